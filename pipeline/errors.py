@@ -1,0 +1,17 @@
+"""Errors the user can act on.
+
+A `DimwamError` message is one line that says what is wrong and what to do; the CLI prints it without a
+traceback and exits non-zero (STYLE.md item 9). Anything else escaping the library is a bug.
+"""
+
+
+class DimwamError(Exception):
+    """A user-facing failure: one line, what is wrong and what to do."""
+
+
+class StoreError(DimwamError):
+    """The zarr episode dataset is missing, malformed, or used wrongly (pipeline/store.py)."""
+
+
+class BagError(DimwamError):
+    """A ROS 2 bag is missing, half-written, or used wrongly (pipeline/bag.py)."""
