@@ -1,0 +1,42 @@
+"""The memory-task suite (DESIGN.md §3). `TASKS` maps each task name to its env class; `make_task` builds one."""
+from __future__ import annotations
+
+import difflib
+
+from pipeline.errors import DimwamError
+
+
+def _registry():
+    from pipeline.tasks.press_button import PressButton
+    from pipeline.tasks.put_back_block import PutBackBlock
+
+    return {cls.name: cls for cls in (PutBackBlock, PressButton)}
+
+
+TASK_NAMES = ("put_back_block", "press_button")
+
+
+def resolve_tasks(names) -> list[str]:
+    """Expand `all`, check every name (one-line error listing the valid ones)."""
+    out = []
+    for n in names:
+        if n == "all":
+            out += [t for t in TASK_NAMES if t not in out]
+            continue
+        if n not in TASK_NAMES:
+            close = difflib.get_close_matches(n, TASK_NAMES, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise DimwamError(f"unknown task {n!r}{hint}; valid tasks: {', '.join(TASK_NAMES)}, all")
+        if n not in out:
+            out.append(n)
+    return out
+
+
+def task_class(name: str):
+    resolve_tasks([name])
+    return _registry()[name]
+
+
+def make_task(name: str, config=None, seed: int = 0):
+    env = task_class(name)(config=config, seed=seed)
+    return env

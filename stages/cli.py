@@ -1,0 +1,49 @@
+"""The `dimwam` command line: one Typer app, one command per stage (DESIGN.md §1).
+
+Each stage lives in its own module under `stages/` and is registered here; the stage modules parse
+options, build library objects, drive progress bars and call into `pipeline/` and `dimwam/`.
+A `DimwamError` anywhere becomes one line on stderr and exit code 2, never a traceback.
+"""
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from pipeline.errors import DimwamError
+
+app = typer.Typer(
+    name="dimwam",
+    help="DiM-WAM: memory-task demonstrations in robosuite, a world action model with "
+    "Diverse Historical Event Memory, and closed-loop evaluation.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# The documented commands, in pipeline order; tests/test_cli.py checks the app exposes exactly these.
+COMMANDS = ("collect", "encode", "train", "replay", "info", "audit", "analyze")
+
+
+def _register() -> None:
+    from stages import collect, info
+
+    app.command("collect")(collect.collect)
+    app.command("info")(info.info)
+    for name in ("encode", "train", "replay", "audit", "analyze"):
+        try:
+            module = __import__(f"stages.{name}", fromlist=[name])
+        except ModuleNotFoundError:
+            continue  # stage not built yet
+        app.command(name)(getattr(module, name))
+
+
+_register()
+
+
+def main() -> None:
+    try:
+        app()
+    except DimwamError as err:
+        typer.echo(f"error: {err}", err=True)
+        sys.exit(2)
