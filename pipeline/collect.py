@@ -1,0 +1,135 @@
+"""Demonstration collection: scripted experts in parallel workers → one bag per episode + one zarr dataset.
+
+Order of writes per episode (crash safety, DESIGN.md §4): the worker writes the bag under a temporary name and
+renames it when complete; the parent then commits the episode to the store (arrays first, `episode_ends`
+last). A seed counts as collected only once committed, so `--resume` redoes any seed whose bag exists but whose
+episode is not in the store, and never duplicates one that is.
+"""
+from __future__ import annotations
+
+import ctypes.util
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+from pipeline.errors import DimwamError
+from pipeline.store import EpisodeStore
+from pipeline.workers import run_jobs
+
+EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
+STORE_NAME, BAGS_NAME = "dataset.zarr", "bags"
+
+
+def bag_name(task: str, seed: int) -> str:
+    return f"{task}_{seed:07d}"
+
+
+def check_rendering() -> None:
+    """Fail fast, before any worker starts, when the headless GL libraries are missing."""
+    backend = os.environ.get("MUJOCO_GL", "egl")
+    lib = {"egl": "EGL", "osmesa": "OSMesa"}.get(backend)
+    if lib and ctypes.util.find_library(lib) is None:
+        pkgs = EGL_PACKAGES if backend == "egl" else "libosmesa6"
+        raise DimwamError(f"MUJOCO_GL={backend} but lib{lib} is not installed; run: apt-get install {pkgs}")
+
+
+@dataclass(frozen=True)
+class CollectJob:
+    task: str
+    seed: int
+    env_config: dict
+    bag_path: str
+
+
+def collect_one(job: CollectJob, cache: dict):
+    """Worker handler: one expert demonstration, bag written, arrays returned."""
+    from pipeline.episode import ExpertDriver, run_episode
+    from pipeline.tasks import make_task
+    from pipeline.tasks.base import EnvConfig
+
+    crash = os.environ.get("DIMWAM_TEST_CRASH_SEED")  # test hook: die natively once on this seed
+    if crash is not None and int(crash) == job.seed:
+        marker = Path(job.bag_path).parent / f".crashed_{job.seed}"
+        if not marker.exists():
+            marker.touch()
+            os.abort()
+    key = (job.task, repr(sorted(job.env_config.items())))
+    if key not in cache:
+        cache.clear()  # one env per worker at a time: each holds a GL context and a simulator
+        cache[key] = make_task(job.task, EnvConfig.from_dict(job.env_config))
+    return run_episode(cache[key], job.seed, ExpertDriver(), bag_path=job.bag_path)
+
+
+def store_attrs(tasks: list[str], env_config: dict) -> dict:
+    from pipeline.tasks import task_class
+
+    return {"tasks": tasks, "env_config": env_config, "cameras": list(env_config["cameras"]),
+            "fps": env_config["control_freq"], "frame_stride": env_config["frame_stride"],
+            "image_size": env_config["image_size"], "action_labels": list(_action_labels()),
+            "instructions": {t: task_class(t).instruction for t in tasks}}
+
+
+def _action_labels():
+    from pipeline.tasks.base import ACTION_LABELS
+
+    return ACTION_LABELS
+
+
+def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool) -> EpisodeStore:
+    """Create `out/` (dataset + bags), or reopen it with --resume after checking it is the same collection."""
+    store_path = out / STORE_NAME
+    try:
+        if resume and store_path.exists():
+            store = EpisodeStore.open(store_path, mode="a")
+            a = store.attrs
+            if a.get("tasks") != tasks or a.get("env_config") != env_config:
+                raise DimwamError(f"--resume: {store_path} holds tasks {a.get('tasks')} with env config "
+                                  f"{a.get('env_config')}, not {tasks} with {env_config}; use another --out")
+            return store
+        if out.exists() and any(out.iterdir()) and not resume:
+            raise DimwamError(f"{out} exists and is not empty; pass --resume to continue it or choose another --out")
+        (out / BAGS_NAME).mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_bytes(b"0" * 1024)
+        probe.unlink()
+        return EpisodeStore.create(store_path, store_attrs(tasks, env_config))
+    except PermissionError as err:
+        raise DimwamError(f"cannot write to {out} ({err.strerror}); choose a writable --out") from None
+    except OSError as err:
+        raise DimwamError(f"cannot write to {out} ({err.strerror}); free space or choose another --out") from None
+
+
+def plan_jobs(store: EpisodeStore, out: Path, tasks: list[str], seeds: list[int], env_config: dict) -> list[CollectJob]:
+    """Every (task, seed) not yet committed; stale bags of uncommitted seeds are removed so they are redone."""
+    done = {(i["task"], int(i["seed"])) for i in store.infos()}
+    jobs = []
+    for task in tasks:
+        for seed in seeds:
+            if (task, seed) in done:
+                continue
+            bag = out / BAGS_NAME / bag_name(task, seed)
+            for stale in (bag, bag.with_name(bag.name + ".partial")):
+                if stale.exists():
+                    shutil.rmtree(stale)
+            jobs.append(CollectJob(task, seed, env_config, str(bag)))
+    return jobs
+
+
+def collect(out: Path, tasks: list[str], seeds: list[int], env_config: dict, workers: int = 1,
+            resume: bool = False, on_episode: Callable[[dict], None] | None = None) -> EpisodeStore:
+    """Collect every (task, seed) into `out/`; returns the store. `on_episode(info)` runs after each commit."""
+    check_rendering()
+    store = open_output(Path(out), tasks, env_config, resume)
+    jobs = plan_jobs(store, Path(out), tasks, seeds, env_config)
+    for _, rec in _results(jobs, workers):
+        info = dict(rec.info, bag=Path(rec.bag).name)
+        store.append_episode(rec.steps, rec.frames, info)
+        if on_episode is not None:
+            on_episode(info)
+    return store
+
+
+def _results(jobs: list[CollectJob], workers: int) -> Iterator:
+    return run_jobs("pipeline.collect:collect_one", [((j.task, j.seed), j) for j in jobs], workers=workers)

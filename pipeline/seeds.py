@@ -1,0 +1,52 @@
+"""Seed ranges: training and evaluation seeds can never overlap, by construction (issue 2).
+
+Demonstrations draw from [0, EVAL_SEED_BASE); closed-loop evaluation from [EVAL_SEED_BASE, ...). The collector
+refuses seeds outside the training range and replay refuses seeds outside the evaluation range, so no command
+line can make them meet. Seeds are sharded by rank (RANK/WORLD_SIZE, as torchrun and Slurm arrays set them),
+so the same command runs on many machines with no code change (DESIGN.md §7).
+"""
+from __future__ import annotations
+
+import os
+
+from pipeline.errors import DimwamError
+
+EVAL_SEED_BASE = 1_000_000
+
+
+def rank_world() -> tuple[int, int]:
+    """(rank, world size) from torchrun's RANK/WORLD_SIZE or a Slurm array's SLURM_ARRAY_TASK_ID/COUNT."""
+    env = os.environ
+    if "WORLD_SIZE" in env:
+        rank, world = int(env.get("RANK", 0)), int(env["WORLD_SIZE"])
+    elif "SLURM_ARRAY_TASK_COUNT" in env:
+        rank = int(env["SLURM_ARRAY_TASK_ID"]) - int(env.get("SLURM_ARRAY_TASK_MIN", 0))
+        world = int(env["SLURM_ARRAY_TASK_COUNT"])
+    else:
+        rank, world = 0, 1
+    if not 0 <= rank < world:
+        raise DimwamError(f"rank {rank} is outside world size {world}; check RANK/WORLD_SIZE")
+    return rank, world
+
+
+def train_seeds(n: int, start: int = 0, rank: int = 0, world: int = 1) -> list[int]:
+    """This rank's share of the demonstration seeds start .. start+n-1."""
+    if n <= 0:
+        raise DimwamError(f"--episodes must be a positive number, got {n}")
+    if start < 0 or start + n > EVAL_SEED_BASE:
+        raise DimwamError(f"demonstration seeds must lie in [0, {EVAL_SEED_BASE}); {start}..{start + n - 1} does not "
+                          "(seeds from there on are reserved for evaluation)")
+    return [s for j, s in enumerate(range(start, start + n)) if j % world == rank]
+
+
+def eval_seeds(n: int, start: int = 0, rank: int = 0, world: int = 1) -> list[int]:
+    """This rank's share of the evaluation seeds EVAL_SEED_BASE+start .. +n-1."""
+    if n <= 0:
+        raise DimwamError(f"--episodes must be a positive number, got {n}")
+    if start < 0:
+        raise DimwamError(f"--seed offsets evaluation seeds from {EVAL_SEED_BASE} and must be >= 0, got {start}")
+    return [EVAL_SEED_BASE + s for j, s in enumerate(range(start, start + n)) if j % world == rank]
+
+
+def is_eval_seed(seed: int) -> bool:
+    return seed >= EVAL_SEED_BASE

@@ -1,0 +1,115 @@
+"""Parallel episode workers that survive native crashes (DESIGN.md §4, issue 2).
+
+The simulator can die natively (seen here once: `malloc(): unsorted double linked list corrupted` after 18
+episodes), taking everything its process held. So each worker is a separate process that runs one job at a
+time and sends back the finished result; the parent watches every worker's process sentinel, and when one dies
+it starts a new worker and re-queues that job. Results come back in completion order.
+
+A job handler is a module-level function `handler(job, cache) -> result`, where `cache` is a per-process dict
+for expensive objects (environments, models) that survive between jobs.
+"""
+from __future__ import annotations
+
+import importlib
+import multiprocessing as mp
+import os
+import traceback
+from collections import deque
+from multiprocessing.connection import wait
+from typing import Any, Callable, Iterable, Iterator
+
+from pipeline.errors import DimwamError
+
+MAX_ATTEMPTS = 3  # a job whose worker dies this many times is reported, not retried forever
+
+
+def _resolve(handler: str) -> Callable:
+    module, name = handler.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _worker_main(conn, handler: str, env: dict) -> None:
+    os.environ.update(env)
+    fn, cache = _resolve(handler), {}
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            return
+        key, job = msg
+        try:
+            conn.send((key, "ok", fn(job, cache)))
+        except DimwamError as err:
+            conn.send((key, "user-error", str(err)))
+        except Exception:  # noqa: BLE001 - sent to the parent, which stops the run with it
+            conn.send((key, "error", traceback.format_exc()))
+
+
+class _Worker:
+    def __init__(self, ctx, handler: str, env: dict):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, handler, env), daemon=True)
+        self.proc.start()
+        child.close()
+        self.job: tuple[Any, Any] | None = None
+
+    def stop(self):
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():
+            self.proc.kill()
+
+
+def run_jobs(handler: str, jobs: Iterable[tuple[Any, Any]], workers: int = 1,
+             worker_env: dict | None = None) -> Iterator[tuple[Any, Any]]:
+    """Run `(key, job)` pairs with `handler`; yield `(key, result)` as each finishes.
+
+    `workers=0` runs in this process (no crash isolation; for debugging and fast tests).
+    """
+    jobs = deque(jobs)
+    if workers <= 0:
+        fn, cache = _resolve(handler), {}
+        while jobs:
+            key, job = jobs.popleft()
+            yield key, fn(job, cache)
+        return
+    ctx = mp.get_context("spawn")  # fork after EGL/OpenMP initialisation is unsafe
+    env = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **(worker_env or {})}  # one core per worker (notes)
+    pool = [_Worker(ctx, handler, env) for _ in range(min(workers, len(jobs)))]
+    attempts: dict[Any, int] = {}
+    try:
+        while jobs or any(w.job is not None for w in pool):
+            for w in pool:
+                if w.job is None and jobs:
+                    w.job = jobs.popleft()
+                    w.conn.send(w.job)
+            ready = wait([w.conn for w in pool if w.job] + [w.proc.sentinel for w in pool if w.job])
+            for i, w in enumerate(pool):
+                if w.job is None:
+                    continue
+                if w.conn in ready and w.conn.poll():
+                    try:
+                        key, status, payload = w.conn.recv()
+                    except (EOFError, OSError):
+                        status = "died"
+                    else:
+                        w.job = None
+                        if status == "ok":
+                            yield key, payload
+                            continue
+                        if status == "user-error":
+                            raise DimwamError(payload)
+                        raise RuntimeError(f"worker failed on job {key!r}:\n{payload}")
+                if w.job is not None and not w.proc.is_alive():
+                    key = w.job[0]
+                    attempts[key] = attempts.get(key, 0) + 1
+                    if attempts[key] >= MAX_ATTEMPTS:
+                        raise DimwamError(f"a worker died {MAX_ATTEMPTS} times on job {key!r} (exit code "
+                                          f"{w.proc.exitcode}); committed episodes are kept, rerun with --resume")
+                    jobs.appendleft(w.job)  # redo this job on a fresh worker
+                    pool[i] = _Worker(ctx, handler, env)
+    finally:
+        for w in pool:
+            w.stop()

@@ -1,0 +1,55 @@
+"""`dimwam collect`: scripted demonstrations → ROS 2 bags + a zarr dataset (DESIGN.md §1, issue 2)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List
+
+import typer
+from tqdm import tqdm
+
+from pipeline.seeds import rank_world, train_seeds
+
+
+def collect(
+    task: List[str] = typer.Option(..., "--task", "-t", help="Task name; repeat it, or `all`."),
+    episodes: int = typer.Option(..., "--episodes", "-n", help="Episodes per task (before sharding by rank)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output dir: writes OUT/bags/<task>_<seed>/ and OUT/dataset.zarr."),
+    seed: int = typer.Option(0, "--seed", help="First demonstration seed (seeds >= 1,000,000 are reserved for evaluation)."),
+    workers: int = typer.Option(2, "--workers", "-w", help="Parallel simulator processes (0: in this process)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted collection in OUT to exactly N episodes."),
+    image_size: int = typer.Option(64, "--image-size", help="Camera resolution in pixels (square)."),
+    cameras: str = typer.Option("head,front", "--cameras", help="Comma-separated cameras: head, front, wrist."),
+    frame_stride: int = typer.Option(4, "--frame-stride", help="Render one frame every this many control steps."),
+):
+    """Run the scripted expert of each task and record every episode.
+
+    Reads: task names and seeds. Writes: one rosbag2 (MCAP) directory per episode under OUT/bags and one zarr
+    dataset OUT/dataset.zarr (images, joints, actions, stages, memory metadata). With RANK/WORLD_SIZE set
+    (torchrun, Slurm arrays) each rank collects its share of the seeds into OUT/rank<r>/.
+    """
+    from pipeline.collect import collect as run
+    from pipeline.tasks import resolve_tasks
+    from pipeline.tasks.base import EnvConfig
+
+    tasks = resolve_tasks(task)
+    rank, world = rank_world()
+    seeds = train_seeds(episodes, seed, rank, world)
+    if world > 1:
+        out = out / f"rank{rank}"
+    env_config = EnvConfig(cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()),
+                           image_size=image_size, frame_stride=frame_stride).to_dict()
+    bar = tqdm(total=len(tasks) * len(seeds), desc="collect", unit="ep", dynamic_ncols=True)
+    wins = []
+
+    def tick(info):
+        wins.append(info["success"])
+        bar.set_postfix(task=info["task"], seed=info["seed"], success=f"{sum(wins)}/{len(wins)}")
+        bar.update()
+
+    try:
+        store = run(out, tasks, seeds, env_config, workers=workers, resume=resume, on_episode=tick)
+    finally:
+        bar.close()
+    s = store.summary()
+    typer.echo(f"{out}: {s['episodes']} episodes, {s['steps']} steps, {s['frames']} frames, "
+               f"success {s['success_rate']:.0%}")

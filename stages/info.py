@@ -1,0 +1,46 @@
+"""`dimwam info`: what a dataset holds, and whether it is intact (issue 2)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def info(
+    path: Path = typer.Argument(..., help="A collection dir (with dataset.zarr and bags/) or a dataset.zarr."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON object instead of text."),
+):
+    """Summarise and verify a dataset: episodes, frames, tasks, success rate, seeds, cameras, latents.
+
+    Reads: DIR/dataset.zarr (and DIR/bags/ to check every episode's bag is present). Writes nothing.
+    Exits 1 when verification finds problems.
+    """
+    from pipeline.collect import BAGS_NAME, STORE_NAME
+    from pipeline.errors import DimwamError
+    from pipeline.store import EpisodeStore
+
+    store_path = path / STORE_NAME if (path / STORE_NAME).exists() else path
+    if not store_path.exists():
+        raise DimwamError(f"{path} does not exist; give a directory written by `dimwam collect`")
+    store = EpisodeStore.open(store_path)
+    bags = store_path.parent / BAGS_NAME
+    s = store.summary(bags_dir=bags if bags.exists() else None)
+    if as_json:
+        typer.echo(json.dumps(s))
+    else:
+        rate = "n/a" if s["episodes"] == 0 else f"{s['success_rate']:.1%}"
+        seeds = s["seeds"]
+        span = f"{min(seeds)}..{max(seeds)}" if seeds else "none"
+        typer.echo(f"dataset   {store_path}")
+        typer.echo(f"episodes  {s['episodes']}  (steps {s['steps']}, frames {s['frames']})")
+        typer.echo(f"tasks     " + ", ".join(f"{t} ×{n}" for t, n in s["tasks"].items()))
+        typer.echo(f"success   {rate}")
+        typer.echo(f"seeds     {span} ({len(set(seeds))} distinct)")
+        typer.echo(f"cameras   {', '.join(s['cameras'])}")
+        typer.echo(f"latents   {'yes, encoder ' + str(s['encoder_id']) if s['has_latents'] else 'no (run `dimwam encode`)'}")
+        typer.echo("verify    " + ("ok" if not s["problems"] else f"{len(s['problems'])} problem(s)"))
+        for p in s["problems"]:
+            typer.echo(f"  - {p}")
+    if s["problems"]:
+        raise typer.Exit(1)
