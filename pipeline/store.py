@@ -1,0 +1,543 @@
+"""The episode dataset: the one owner of the zarr v3 store format (DESIGN.md §4 "Dataset", STYLE.md item 6).
+
+Layout (time-major, as diffusion_policy's replay buffer, with two time bases because images are rendered
+only every `frame_stride` control steps):
+
+    /                     attrs: format="dimwam-episodes", schema_version=1, + creator's attrs
+                                 (tasks, env config, cameras, fps, frame_stride, image size, encoder_id, ...)
+    data/<step key>       (S, ...)  step-rate, all episodes concatenated       attrs: time_base="step"
+    data/<frame key>      (F, ...)  frame-rate, all episodes concatenated      attrs: time_base="frame"
+    data/frame_step       (F,) i32  step index, within its episode, of each frame
+    meta/episode_ends     (E,) i64  cumulative step counts   <- the commit record
+    meta/frame_ends       (E,) i64  cumulative frame counts
+    meta/seed             (E,) i64
+    meta/success          (E,) bool
+    meta/info             (E,) str  one JSON object per episode (whatever the collector passes)
+
+Crash safety. The number of committed episodes is `len(meta/episode_ends)`; readers use only that many
+entries of every meta array and only rows up to the ends. `append_episode` first truncates every array to
+its committed length (rows past the ends are leftovers of a crash), appends the data arrays, then seed,
+success, info, then frame_ends, and episode_ends LAST. zarr's local store writes every chunk and metadata
+file atomically (temp file + rename), so a kill -9 at any moment leaves the committed episodes intact.
+Appending one row is two writes (the shape in zarr.json, then the chunk), so a kill between them leaves
+a trailing entry that reads as the fill value: ends use fill_value -1, and a trailing -1 is not committed.
+
+Derived frame arrays (`latent`, written by `dimwam encode`) are written whole by `write_frame_array`, and
+only then listed in the root attribute `derived` together with their attrs (e.g. `encoder_id`), in one
+atomic attrs write: a crash mid-encode leaves no encoder_id and the latents count as absent.
+
+Single writer: one process appends at a time (the collector's parent); any number may read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+from collections import Counter
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping
+
+import numpy as np
+import zarr
+
+from pipeline.errors import StoreError
+
+SCHEMA_VERSION = 1
+FORMAT = "dimwam-episodes"
+STEP, FRAME = "step", "frame"  # the two time bases
+FRAME_STEP = "frame_step"  # frame key linking the time bases
+LATENT = "latent"  # the derived frame key `dimwam encode` writes
+RESERVED_ATTRS = ("format", "schema_version", "derived", "expected_keys")
+
+STEP_CHUNK = 2048  # rows; step arrays are a few floats wide (~60 KB per chunk for joint_pos)
+FRAME_CHUNK = 64  # rows; ~3 MB raw per chunk for one 128x128 RGB camera
+META_CHUNK = 256  # episodes; appending rewrites the last chunk, and info JSONs are ~1 KB each
+_KEY_RE = re.compile(r"^[A-Za-z0-9_]+$")
+_META = ("seed", "success", "info")
+
+
+def _json_default(obj: Any) -> Any:
+    """Let numpy scalars and arrays into the episode info (they usually come straight from the env)."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
+
+
+def _jsonable(d: Mapping[str, Any], what: str) -> dict[str, Any]:
+    try:
+        return json.loads(json.dumps(dict(d), default=_json_default))
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"{what} is not JSON-serialisable ({exc}); pass plain numbers, strings, lists, dicts") from None
+
+
+class EpisodeStore:
+    """A dimwam episode dataset. Build with `EpisodeStore.create(...)` or `EpisodeStore.open(...)`."""
+
+    # -- construction --------------------------------------------------------------------------------
+
+    def __init__(self, group: zarr.Group, path: Path, mode: str) -> None:
+        """Private: use `create` or `open`, which check the invariants."""
+        self._g = group
+        self.path = path
+        self.mode = mode
+        self._arrays: dict[str, zarr.Array] = {}
+        self._load()
+
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        attrs: Mapping[str, Any] | None = None,
+        *,
+        step_keys: Iterable[str] | None = None,
+        frame_keys: Iterable[str] | None = None,
+    ) -> "EpisodeStore":
+        """Create an empty store (refuses an existing non-empty path). `step_keys`/`frame_keys`, if given,
+        are the exact keys every `append_episode` must supply (otherwise the first episode fixes them)."""
+        p = Path(path)
+        if p.exists() and (not p.is_dir() or any(p.iterdir())):
+            raise StoreError(f"{p} already exists and is not empty; choose a new path or delete it")
+        user = _jsonable(attrs or {}, "store attrs")
+        if clash := [k for k in RESERVED_ATTRS if k in user]:
+            raise StoreError(f"store attrs {clash} are reserved by the store; rename them")
+        expected = None
+        if step_keys is not None or frame_keys is not None:
+            expected = {STEP: sorted(step_keys or []), FRAME: sorted(frame_keys or [])}
+            for k in expected[STEP] + expected[FRAME]:
+                cls._check_key(k)
+        g = zarr.open_group(p, mode="w", zarr_format=3)
+        meta = g.create_group("meta")
+        g.create_group("data")
+        for name in ("episode_ends", "frame_ends"):
+            meta.create_array(name, shape=(0,), dtype="i8", chunks=(META_CHUNK,), fill_value=-1)
+        meta.create_array("seed", shape=(0,), dtype="i8", chunks=(META_CHUNK,), fill_value=-1)
+        meta.create_array("success", shape=(0,), dtype=bool, chunks=(META_CHUNK,), fill_value=False)
+        meta.create_array("info", shape=(0,), dtype=str, chunks=(META_CHUNK,))
+        # schema_version last: a crash during create leaves something `open` refuses, not a broken dataset.
+        g.attrs.put({**user, "format": FORMAT, "schema_version": SCHEMA_VERSION, "derived": {},
+                     "expected_keys": expected})
+        return cls(g, p, "a")
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, mode: str = "r") -> "EpisodeStore":
+        """Open an existing store, read-only ("r") or for appending ("a")."""
+        if mode not in ("r", "a"):
+            raise StoreError(f"mode {mode!r} is not supported; use 'r' (read) or 'a' (append)")
+        p = Path(path)
+        if not p.exists():
+            raise StoreError(f"no dataset at {p}; run `dimwam collect` to create one, or check the path")
+        if not (p / "zarr.json").is_file():
+            raise StoreError(f"{p} is not a zarr v3 store (no zarr.json); point at a dataset made by `dimwam collect`")
+        try:
+            g = zarr.open_group(p, mode="r" if mode == "r" else "r+", zarr_format=3)
+            attrs = dict(g.attrs)
+        except Exception as exc:  # noqa: BLE001 - zarr raises many types for a damaged store
+            raise StoreError(f"{p} is not a readable zarr v3 group ({type(exc).__name__}: {exc})".replace("\n", " ")) from None
+        version = attrs.get("schema_version")
+        if attrs.get("format") != FORMAT or not isinstance(version, int):
+            raise StoreError(f"{p} is not a dimwam dataset (no format/schema_version attrs); if a `create` crashed, delete it and re-run `dimwam collect`")
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{p} has schema_version {version}, this dimwam reads up to {SCHEMA_VERSION}; upgrade dimwam")
+        if version < 1:
+            raise StoreError(f"{p} has an invalid schema_version {version}; re-create it with `dimwam collect`")
+        missing = [f"meta/{n}" for n in ("episode_ends", "frame_ends", *_META) if f"meta/{n}" not in g]
+        if missing or "data" not in g:
+            raise StoreError(f"{p} lacks {missing or ['data']}; the dataset is damaged, re-create it with `dimwam collect`")
+        return cls(g, p, mode)
+
+    def _load(self) -> None:
+        """Read the commit record and index the data arrays."""
+        self._arrays = {f"meta/{n}": self._g[f"meta/{n}"] for n in ("episode_ends", "frame_ends", *_META)}
+        self._time_base: dict[str, str] = {}
+        for key, arr in self._g["data"].arrays():
+            tb = arr.attrs.get("time_base")
+            if tb not in (STEP, FRAME):
+                raise StoreError(f"{self.path}: data/{key} has no valid time_base attr; the dataset is damaged, re-create it")
+            self._arrays[f"data/{key}"] = arr
+            self._time_base[key] = tb
+        ends = self._arrays["meta/episode_ends"][:]
+        n = len(ends)
+        if n and ends[-1] < 0:  # a kill between the resize and the write of the commit entry
+            n -= 1
+        self._ends = np.asarray(ends[:n], dtype=np.int64)
+        self._frame_ends = np.asarray(self._arrays["meta/frame_ends"][:n], dtype=np.int64)
+
+    @staticmethod
+    def _check_key(key: str) -> None:
+        if not isinstance(key, str) or not _KEY_RE.match(key) or key == "info":
+            raise StoreError(f"bad array key {key!r}; use letters, digits and underscores (and not 'info')")
+
+    def _require_writable(self) -> None:
+        if self.mode != "a":
+            raise StoreError(f"{self.path} is open read-only; open it with mode='a' to write")
+
+    # -- sizes and attributes ------------------------------------------------------------------------
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self._ends)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    @property
+    def n_frames(self) -> int:
+        return int(self._frame_ends[-1]) if len(self._frame_ends) else 0
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """Root attributes (a copy); includes schema_version and the creator's configuration."""
+        return dict(self._g.attrs)
+
+    def update_attrs(self, **kv: Any) -> None:
+        """Merge creator-level attributes (not the reserved ones) into the root, atomically."""
+        self._require_writable()
+        kv = _jsonable(kv, "store attrs")
+        if clash := [k for k in RESERVED_ATTRS if k in kv]:
+            raise StoreError(f"store attrs {clash} are reserved by the store; rename them")
+        self._g.attrs.put({**self._g.attrs, **kv})
+
+    @property
+    def step_keys(self) -> list[str]:
+        return sorted(k for k, tb in self._time_base.items() if tb == STEP)
+
+    @property
+    def frame_keys(self) -> list[str]:
+        """Frame keys that are complete for every committed frame (collected ones and finished derived ones)."""
+        return sorted(k for k, tb in self._time_base.items() if tb == FRAME and self.has(k))
+
+    def keys(self, time_base: str | None = None) -> list[str]:
+        """Data keys: all, or those of one time base ("step" or "frame")."""
+        if time_base not in (None, STEP, FRAME):
+            raise StoreError(f"time_base {time_base!r} is not one of 'step', 'frame'")
+        return {STEP: self.step_keys, FRAME: self.frame_keys, None: self.step_keys + self.frame_keys}[time_base]
+
+    def _derived(self) -> dict[str, dict]:
+        return dict(self._g.attrs.get("derived") or {})
+
+    def has(self, key: str) -> bool:
+        """True if `data/<key>` exists and covers all committed rows; a derived array also needs its
+        commit in the `derived` attr (so a crashed or outdated encode counts as absent)."""
+        tb = self._time_base.get(key)
+        if tb is None:
+            return False
+        arr = self._arrays[f"data/{key}"]
+        if tb == STEP:
+            return arr.shape[0] >= self.n_steps
+        if arr.attrs.get("derived") and key not in self._derived():
+            return False
+        return arr.shape[0] >= self.n_frames
+
+    # -- reading ---------------------------------------------------------------------------------------
+
+    def _episode_index(self, i: int) -> int:
+        n = self.n_episodes
+        j = i + n if i < 0 else i
+        if not 0 <= j < n:
+            raise IndexError(f"episode {i} out of range for a store of {n} episodes")
+        return j
+
+    def step_slice(self, i: int) -> slice:
+        i = self._episode_index(i)
+        return slice(int(self._ends[i - 1]) if i else 0, int(self._ends[i]))
+
+    def frame_slice(self, i: int) -> slice:
+        i = self._episode_index(i)
+        return slice(int(self._frame_ends[i - 1]) if i else 0, int(self._frame_ends[i]))
+
+    def array(self, key: str) -> zarr.Array:
+        """The zarr array behind `data/<key>`, for chunked reads; rows past `n_steps`/`n_frames` are not data."""
+        if key not in self._time_base:
+            raise StoreError(f"{self.path} has no array {key!r}; it has {sorted(self._time_base)}")
+        return self._arrays[f"data/{key}"]
+
+    def read(self, key: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
+        """Committed rows [start, stop) of `data/<key>` as numpy (only what is asked for is read)."""
+        end = self.n_steps if self._time_base.get(key) == STEP else self.n_frames
+        if self._time_base.get(key) == FRAME and not self.has(key):
+            raise StoreError(f"{self.path}: {key} does not cover all frames; run `dimwam encode` again")
+        s, e, _ = slice(start, stop).indices(end)
+        return self.array(key)[s:e]
+
+    def episode(self, i: int) -> dict[str, Any]:
+        """All step and (complete) frame arrays of episode `i`, plus `info` (a dict)."""
+        ss, fs = self.step_slice(i), self.frame_slice(i)
+        out: dict[str, Any] = {k: self._arrays[f"data/{k}"][ss] for k in self.step_keys}
+        out.update({k: self._arrays[f"data/{k}"][fs] for k in self.frame_keys})
+        j = self._episode_index(i)
+        out["info"] = json.loads(self._arrays["meta/info"][j : j + 1][0])
+        return out
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return (self.episode(i) for i in range(self.n_episodes))
+
+    def infos(self) -> list[dict[str, Any]]:
+        return [json.loads(s) for s in self._arrays["meta/info"][: self.n_episodes]] if self.n_episodes else []
+
+    def seeds(self) -> np.ndarray:
+        return np.asarray(self._arrays["meta/seed"][: self.n_episodes], dtype=np.int64)
+
+    def successes(self) -> np.ndarray:
+        return np.asarray(self._arrays["meta/success"][: self.n_episodes], dtype=bool)
+
+    # -- appending -------------------------------------------------------------------------------------
+
+    def _validate(self, steps: Mapping[str, Any], frames: Mapping[str, Any], info: Mapping[str, Any]):
+        steps = {k: np.asarray(v) for k, v in steps.items()}
+        frames = {k: np.asarray(v) for k, v in frames.items()}
+        for k in list(steps) + list(frames):
+            self._check_key(k)
+        if both := set(steps) & set(frames):
+            raise StoreError(f"keys {sorted(both)} given as both step and frame arrays; pick one time base")
+        if not steps:
+            raise StoreError("an episode needs at least one step array (e.g. action)")
+        lens = {k: v.shape[0] if v.ndim else None for k, v in steps.items()}
+        n_steps = next(iter(lens.values()))
+        if None in lens.values() or len(set(lens.values())) != 1 or n_steps < 1:
+            raise StoreError(f"step arrays must share one length >= 1 along axis 0, got {lens}")
+        flens = {k: v.shape[0] if v.ndim else None for k, v in frames.items()}
+        if None in flens.values() or len(set(flens.values())) > 1:
+            raise StoreError(f"frame arrays must share one length along axis 0, got {flens}")
+        n_frames = next(iter(flens.values()), 0)
+        if frames:
+            if FRAME_STEP not in frames:
+                raise StoreError(f"frame arrays need '{FRAME_STEP}' (step index of each frame in its episode)")
+            fstep = frames[FRAME_STEP]
+            if fstep.ndim != 1 or fstep.dtype.kind not in "iu":
+                raise StoreError(f"'{FRAME_STEP}' must be a 1-D integer array, got {fstep.dtype} {fstep.shape}")
+            if n_frames and (fstep.min() < 0 or fstep.max() >= n_steps or np.any(np.diff(fstep) <= 0)):
+                raise StoreError(f"'{FRAME_STEP}' must increase strictly within [0, {n_steps}); got {fstep.tolist()}")
+        for k, v in {**steps, **frames}.items():
+            if v.dtype.kind not in "biuf":
+                raise StoreError(f"array {k} has dtype {v.dtype}; only bool, int, uint and float are stored")
+
+        expected = self._g.attrs.get("expected_keys")
+        derived = self._derived_keys()
+        if self.n_episodes == 0 and expected is None:
+            want = None  # the first episode fixes the keys
+        elif self.n_episodes == 0:
+            want = {STEP: set(expected[STEP]), FRAME: set(expected[FRAME])}
+        else:
+            want = {tb: {k for k, b in self._time_base.items() if b == tb} for tb in (STEP, FRAME)}
+        if want is not None:
+            frame_given = set(frames) - derived  # derived arrays (latents) may be left out of an append
+            frame_want = want[FRAME] - derived
+            if set(steps) != want[STEP] or frame_given != frame_want:
+                raise StoreError(
+                    f"episode keys differ from the store's: steps {sorted(steps)} vs {sorted(want[STEP])}, "
+                    f"frames {sorted(frame_given)} vs {sorted(frame_want)}; pass the same keys every episode"
+                )
+        if self.n_episodes:
+            for k, v in {**steps, **frames}.items():
+                arr = self._arrays[f"data/{k}"]
+                if v.dtype != arr.dtype or v.shape[1:] != arr.shape[1:]:
+                    raise StoreError(
+                        f"data/{k}: got {v.dtype} {v.shape[1:]} per row, the store has {arr.dtype} "
+                        f"{arr.shape[1:]}; cast/reshape before appending"
+                    )
+            for k in derived & set(frames):
+                if self._arrays[f"data/{k}"].shape[0] < self.n_frames:
+                    raise StoreError(f"data/{k} does not cover the stored frames; leave it out or re-run `dimwam encode`")
+
+        info = _jsonable(info, "episode info")
+        for k, kind in (("seed", int), ("success", bool)):
+            if not isinstance(info.get(k), kind) or (kind is int and isinstance(info[k], bool)):
+                raise StoreError(f"episode info needs '{k}' as {kind.__name__}, got {info.get(k)!r}")
+        for k, n in (("n_steps", n_steps), ("n_frames", n_frames)):
+            if info.setdefault(k, n) != n:
+                raise StoreError(f"episode info says {k}={info[k]} but the arrays have {n}; fix the caller")
+        return steps, frames, info, n_steps, n_frames
+
+    def _derived_keys(self) -> set[str]:
+        return {k for k, tb in self._time_base.items()
+                if tb == FRAME and self._arrays[f"data/{k}"].attrs.get("derived")}
+
+    def _append_rows(self, name: str, arr: zarr.Array, start: int, values: np.ndarray) -> None:
+        """Write `values` at rows [start, start+len) of `arr`, growing it: the shape first, then the chunks.
+        (Tests monkeypatch this to simulate a crash at every write.)"""
+        arr.resize((start + len(values), *arr.shape[1:]))
+        if len(values):
+            arr[start : start + len(values)] = values
+
+    def _truncate(self) -> None:
+        """Drop rows past the committed lengths: leftovers of a crashed append."""
+        committed = {STEP: self.n_steps, FRAME: self.n_frames}
+        for name, arr in self._arrays.items():
+            if name.startswith("data/"):
+                n = committed[self._time_base[name[5:]]]
+            else:
+                n = self.n_episodes
+            if arr.shape[0] > n:
+                arr.resize((n, *arr.shape[1:]))
+
+    def _new_array(self, key: str, tb: str, like: np.ndarray, derived: bool = False) -> zarr.Array:
+        rows = STEP_CHUNK if tb == STEP else FRAME_CHUNK
+        arr = self._g["data"].create_array(
+            key, shape=(0, *like.shape[1:]), dtype=like.dtype, chunks=(rows, *like.shape[1:]),
+            attributes={"time_base": tb, "derived": derived}, overwrite=True,
+        )
+        self._arrays[f"data/{key}"] = arr
+        self._time_base[key] = tb
+        return arr
+
+    def append_episode(
+        self, steps: Mapping[str, Any], frames: Mapping[str, Any], info: Mapping[str, Any]
+    ) -> int:
+        """Commit one episode; returns its index. `steps`: {key: (T, ...)}, `frames`: {key: (F, ...)} with
+        `frame_step`, `info`: JSON-serialisable dict with at least `seed` (int) and `success` (bool)."""
+        self._require_writable()
+        steps, frames, info, n_steps, n_frames = self._validate(steps, frames, info)
+        e, s0, f0 = self.n_episodes, self.n_steps, self.n_frames
+        if e == 0:  # nothing committed: arrays left by a crashed first append carry no data
+            for key in list(self._time_base):
+                del self._g["data"][key]
+                del self._arrays[f"data/{key}"], self._time_base[key]
+        self._truncate()
+        for tb, arrays, start in ((STEP, steps, s0), (FRAME, frames, f0)):
+            for key, v in arrays.items():
+                arr = self._arrays.get(f"data/{key}")
+                if arr is None:  # (not `or`: an empty zarr array is falsy)
+                    arr = self._new_array(key, tb, v)
+                self._append_rows(f"data/{key}", arr, start, v)
+        self._append_rows("meta/seed", self._arrays["meta/seed"], e, np.array([info["seed"]], dtype=np.int64))
+        self._append_rows("meta/success", self._arrays["meta/success"], e, np.array([info["success"]]))
+        self._append_rows("meta/info", self._arrays["meta/info"], e, np.array([json.dumps(info)], dtype=object))
+        self._append_rows("meta/frame_ends", self._arrays["meta/frame_ends"], e,
+                          np.array([f0 + n_frames], dtype=np.int64))
+        self._append_rows("meta/episode_ends", self._arrays["meta/episode_ends"], e,  # the commit
+                          np.array([s0 + n_steps], dtype=np.int64))
+        self._ends = np.append(self._ends, s0 + n_steps)
+        self._frame_ends = np.append(self._frame_ends, f0 + n_frames)
+        return e
+
+    # -- derived frame arrays (encode) ---------------------------------------------------------------
+
+    def write_frame_array(
+        self,
+        key: str,
+        data: np.ndarray | Iterable[np.ndarray],
+        attrs_update: Mapping[str, Any] | None = None,
+    ) -> None:
+        """Write a derived array over all committed frames, e.g. `latent` (F, ...), from one array or an
+        iterator of consecutive (f_i, ...) chunks; then commit it with `attrs_update` (e.g. encoder_id)."""
+        self._require_writable()
+        self._check_key(key)
+        if self._time_base.get(key) and not self._arrays[f"data/{key}"].attrs.get("derived"):
+            raise StoreError(f"data/{key} holds collected data and cannot be overwritten; pick another key")
+        attrs_update = _jsonable(attrs_update or {}, "attrs_update")
+        if clash := [k for k in RESERVED_ATTRS if k in attrs_update]:
+            raise StoreError(f"attrs {clash} are reserved by the store; rename them")
+        # Un-commit first: from here until the end, the array and its attrs count as absent.
+        derived = self._derived()
+        derived.pop(key, None)
+        root = {k: v for k, v in self._g.attrs.items() if k not in attrs_update}
+        self._g.attrs.put({**root, "derived": derived})
+
+        n = self.n_frames
+        chunks = iter([data]) if isinstance(data, np.ndarray) else iter(data)
+        arr, written = None, 0
+        for chunk in chunks:
+            chunk = np.asarray(chunk)
+            if arr is None:
+                arr = self._new_array(key, FRAME, chunk, derived=True)
+                arr.resize((n, *chunk.shape[1:]))
+            if chunk.dtype != arr.dtype or chunk.shape[1:] != arr.shape[1:] or written + len(chunk) > n:
+                raise StoreError(f"{key}: chunk {chunk.dtype} {chunk.shape} does not fit {arr.dtype} "
+                                 f"{arr.shape} after {written} rows; yield consecutive chunks of one shape")
+            arr[written : written + len(chunk)] = chunk
+            written += len(chunk)
+        if written != n:
+            raise StoreError(f"{key}: got {written} rows for {n} committed frames; write one row per frame")
+        derived[key] = attrs_update
+        self._g.attrs.put({**root, **attrs_update, "derived": derived})  # the commit
+
+    # -- checks and summary ----------------------------------------------------------------------------
+
+    def verify(self, bags_dir: str | os.PathLike | None = None) -> list[str]:
+        """Problems with the committed episodes (empty if none); with `bags_dir`, also that each episode's
+        bag (`info["bag"]`, relative to bags_dir) exists and is complete."""
+        problems: list[str] = []
+        e, s, f = self.n_episodes, self.n_steps, self.n_frames
+        ends, fends = self._ends, self._frame_ends
+        if e and (ends[0] <= 0 or np.any(np.diff(ends) <= 0)):
+            problems.append("meta/episode_ends is not strictly increasing from > 0")
+        if len(fends) < e:
+            problems.append(f"meta/frame_ends has {len(fends)} entries for {e} episodes")
+        elif e and (fends[0] < 0 or np.any(np.diff(fends) < 0)):
+            problems.append("meta/frame_ends is not non-decreasing from >= 0")
+        for n in _META:
+            if (have := self._arrays[f"meta/{n}"].shape[0]) < e:
+                problems.append(f"meta/{n} has {have} entries for {e} episodes")
+        for key, tb in sorted(self._time_base.items()):
+            arr = self._arrays[f"data/{key}"]
+            need = s if tb == STEP else f
+            if arr.shape[0] < need:
+                fix = "re-run `dimwam encode`" if arr.attrs.get("derived") else "the dataset is damaged"
+                problems.append(f"data/{key} has {arr.shape[0]} rows for {need} committed {tb}s; {fix}")
+        if problems:
+            return problems
+        if f and FRAME_STEP in self._time_base:
+            fstep = self._arrays[f"data/{FRAME_STEP}"][:f]
+            for i in range(e):
+                fs, ss = self.frame_slice(i), self.step_slice(i)
+                x = fstep[fs]
+                if len(x) and (x.min() < 0 or x.max() >= ss.stop - ss.start or np.any(np.diff(x) <= 0)):
+                    problems.append(f"episode {i}: frame_step outside [0, {ss.stop - ss.start}) or not increasing")
+        elif f:
+            problems.append(f"{f} frames but no data/{FRAME_STEP}")
+        try:
+            infos = self.infos()
+        except json.JSONDecodeError as exc:
+            return problems + [f"meta/info holds invalid JSON ({exc})"]
+        seeds, succ = self.seeds(), self.successes()
+        for i, info in enumerate(infos):
+            if info.get("seed") != seeds[i] or info.get("success") != succ[i]:
+                problems.append(f"episode {i}: info seed/success disagree with meta/seed, meta/success")
+        if bags_dir is not None:
+            from pipeline.bag import is_complete_bag  # lazy: the store itself needs no ROS tooling
+
+            root = Path(bags_dir)
+            for i, info in enumerate(infos):
+                if not info.get("bag"):
+                    problems.append(f"episode {i}: info has no 'bag' name")
+                elif not is_complete_bag(root / info["bag"]):
+                    problems.append(f"episode {i}: bag {root / info['bag']} is missing or incomplete")
+        return problems
+
+    def summary(self, bags_dir: str | os.PathLike | None = None) -> dict[str, Any]:
+        """What the dataset holds, for `dimwam` status output and tests."""
+        attrs, infos, succ = self.attrs, self.infos(), self.successes()
+        tasks = Counter(str(info.get("task", attrs.get("task", "?"))) for info in infos)
+        cameras = attrs.get("cameras") or [k[len("image_"):] for k in self.frame_keys if k.startswith("image_")]
+        has_latents = self.has(LATENT)
+        return {
+            "episodes": self.n_episodes,
+            "frames": self.n_frames,
+            "steps": self.n_steps,
+            "tasks": dict(tasks),
+            "success_rate": float(succ.mean()) if len(succ) else None,
+            "seeds": self.seeds().tolist(),
+            "cameras": list(cameras),
+            "has_latents": has_latents,
+            "encoder_id": attrs.get("encoder_id") if has_latents else None,
+            "problems": self.verify(bags_dir),
+        }
+
+    def __repr__(self) -> str:
+        return f"EpisodeStore({str(self.path)!r}, mode={self.mode!r}, episodes={self.n_episodes}, steps={self.n_steps}, frames={self.n_frames})"
+
+
+def remove_store(path: str | os.PathLike) -> None:
+    """Delete a store directory (only if it is a dimwam dataset, so a typo cannot delete something else)."""
+    EpisodeStore.open(path)
+    shutil.rmtree(path)
