@@ -150,6 +150,9 @@ class MemoryTaskEnv(ManipulationEnv):
     stage_names: tuple[str, ...] = ()
     memory_variable: str = ""  # what must be remembered
     n_choices: int = 0  # size of the discrete memory variable (chance = 1 / n_choices), 0 if none
+    # cameras that keep the evidence visible after its interval; declared, since metadata cannot show it.
+    # The paper's audit (Table I) found the wrist view leaks the initial state through the arm's pose.
+    leaking_cameras: dict = {"wrist": "pose-dependent leakage (paper Table I); not measured here"}
 
     def __init__(self, config: EnvConfig | None = None, seed: int = 0):
         self.config = config or EnvConfig()
