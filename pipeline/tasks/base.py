@@ -30,14 +30,23 @@ from pipeline.errors import DimwamError
 
 
 def _import_robosuite():
-    import logging
+    """Import robosuite with our macros: upright images (DESIGN.md §3) and a quiet console.
 
+    robosuite reads overrides from an optional `robosuite.macros_private` module; providing one here sets the
+    macros before robosuite reads them, and silences its start-up warnings about the missing file.
+    """
+    import sys
+    import types
+
+    if "robosuite" not in sys.modules:
+        private = types.ModuleType("robosuite.macros_private")
+        private.IMAGE_CONVENTION = "opencv"
+        private.CONSOLE_LOGGING_LEVEL = "ERROR"
+        sys.modules["robosuite.macros_private"] = private
     import robosuite
     from robosuite import macros
 
-    macros.IMAGE_CONVENTION = "opencv"  # upright images (DESIGN.md §3)
-    macros.CONSOLE_LOGGING_LEVEL = "WARN"
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    macros.IMAGE_CONVENTION = "opencv"
     return robosuite
 
 
