@@ -1,0 +1,27 @@
+"""`dimwam encode`: visual latents for every stored camera frame (issue 5)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from tqdm import tqdm
+
+
+def encode(
+    dirs: List[Path] = typer.Argument(..., help="Collection dirs (holding dataset.zarr) to encode."),
+    preset: str = typer.Option("default", "--preset", help="debug | default | paper (encoder fitting steps)."),
+    encoder: Optional[Path] = typer.Option(None, "--encoder", help="Reuse this fitted encoder dir instead of fitting one."),
+    force: bool = typer.Option(False, "--force", help="Refit (without --encoder) and re-encode even if latents exist."),
+):
+    """Fit (or reuse) the frozen image autoencoder and write latents into each dataset.
+
+    Reads: DIR/dataset.zarr images. Writes: the `latent` frame array and `encoder_id` into DIR/dataset.zarr, and
+    the fitted encoder to DIR/encoder/ (first DIR) unless --encoder is given. Re-running is a no-op.
+    """
+    from pipeline.dataset import open_stores
+    from pipeline.encode import encode_datasets
+
+    total = sum(s.n_frames for s in open_stores(dirs, need_latents=False))
+    with tqdm(total=total, desc="encode", unit="frame", dynamic_ncols=True) as bar:
+        encode_datasets(dirs, preset=preset, encoder=encoder, force=force, progress=bar.update, log=tqdm.write)
