@@ -1,0 +1,103 @@
+"""Evaluation metrics and the results tables (DESIGN.md §6), shaped like the paper's Tables II-IV.
+
+Per task and model: full-task success rate (SR), stage success ratio (SSR: completed stages / stages, averaged
+over rollouts) and, where the task has a discrete memory variable, choice accuracy (the memory-dependent choice
+was right) against its chance level. Intervals are Wilson 95% score intervals: with n of a few dozen rollouts
+they are wide, and the tables say n beside every rate.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion k/n."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(outcomes: list[dict]) -> list[dict]:
+    """Rows per (model, task) from raw per-rollout outcomes (keys: model, task, success, stages_done, n_stages,
+    choice, value, n_choices)."""
+    groups = defaultdict(list)
+    for o in outcomes:
+        groups[(o["model"], o["task"])].append(o)
+    rows = []
+    for (model, task), eps in groups.items():
+        n, k = len(eps), sum(bool(e["success"]) for e in eps)
+        lo, hi = wilson(k, n)
+        row = {"model": model, "task": task, "tmc": eps[0].get("tmc", ""), "n": n, "sr": k / n, "sr_lo": lo, "sr_hi": hi,
+               "ssr": sum(e["stages_done"] / max(1, e["n_stages"]) for e in eps) / n}
+        kc = eps[0].get("n_choices") or 0
+        if kc:
+            right = sum(e.get("choice") is not None and e["choice"] == e.get("value") for e in eps)
+            row.update(choice_acc=right / n, chance=1.0 / kc)
+        rows.append(row)
+    return rows
+
+
+def _pct(x) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}"
+
+
+def success_table(rows: list[dict]) -> str:
+    """Table II shape: tasks as rows, models as columns (SR % [95% CI], n), with M(1)/M(n)/overall averages."""
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    by = {(r["model"], r["task"]): r for r in rows}
+    head = "| Task | TMC | " + " | ".join(models) + " |"
+    lines = [head, "|---|---|" + "---|" * len(models)]
+    for t in tasks:
+        tmc = next(r["tmc"] for r in rows if r["task"] == t)
+        cells = []
+        for m in models:
+            r = by.get((m, t))
+            cells.append("—" if r is None else f"{_pct(r['sr'])} [{_pct(r['sr_lo'])}, {_pct(r['sr_hi'])}] (n={r['n']})")
+        lines.append(f"| {t} | {tmc} | " + " | ".join(cells) + " |")
+    for label, sel in (("M(1) average", "M(1)"), ("M(n) average", "M(n)"), ("Overall average", None)):
+        cells, any_row = [], False
+        for m in models:
+            rs = [r for r in rows if r["model"] == m and (sel is None or r["tmc"] == sel)]
+            any_row |= bool(rs)
+            cells.append("—" if not rs else _pct(sum(r["sr"] for r in rs) / len(rs)))
+        if any_row:
+            lines.append(f"| {label} | — | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def detail_table(rows: list[dict]) -> str:
+    """Per model and task: SR with interval, SSR, choice accuracy against chance."""
+    lines = ["| Model | Task | n | SR % [95% CI] | SSR % | Choice acc. % | Chance % |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['model']} | {r['task']} | {r['n']} | {_pct(r['sr'])} [{_pct(r['sr_lo'])}, {_pct(r['sr_hi'])}] | "
+                     f"{_pct(r['ssr'])} | {_pct(r.get('choice_acc'))} | {_pct(r.get('chance'))} |")
+    return "\n".join(lines)
+
+
+def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
+    """results.json (raw outcomes), results.csv (rows) and results.md (tables) in `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(outcomes)
+    (out / "results.json").write_text(json.dumps({"rollouts": outcomes, "rows": rows}, indent=1))
+    buf = io.StringIO()
+    fields = ["model", "task", "tmc", "n", "sr", "sr_lo", "sr_hi", "ssr", "choice_acc", "chance"]
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    w.writerows(rows)
+    (out / "results.csv").write_text(buf.getvalue())
+    n = max(r["n"] for r in rows)
+    (out / "results.md").write_text(
+        "## Full-task success rate (%), 95% Wilson interval\n\n" + success_table(rows)
+        + f"\n\nn is small (at most {n} rollouts per cell): differences inside the intervals are not evidence.\n\n"
+        "## Stage success and memory choice\n\n" + detail_table(rows) + "\n")
+    return rows
