@@ -1,0 +1,144 @@
+"""Contract tests for the task suite (DESIGN.md §3), run over every registered task (`TASK_NAMES`), so a task
+added to the registry is covered without touching this file:
+
+- the scripted expert succeeds (no cameras: the expert and the success check do not need them);
+- demonstrations are deterministic given the seed: the camera-less expert here, run after another seed in the
+  same env, reproduces the actions `dimwam collect` recorded for that seed in another process with cameras on
+  (so no state leaks between episodes of a reused env, and rendering does not perturb the simulation);
+- replaying the recorded actions open-loop from the seed reproduces success and the final simulator state;
+- the memory evidence ends more than one default local window (30 frames x stride 4 = 120 control steps)
+  before the decision point, so every episode tests memory;
+- one instruction per task, the same for every value of the memory variable.
+
+The slow tier runs 100 seeds per task (>= 95% success, evidence outside the window in every episode).
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.collect import STORE_NAME
+from pipeline.episode import ExpertDriver, replay_actions, run_episode
+from pipeline.tasks import TASK_NAMES, make_task, task_class
+from pipeline.store import EpisodeStore
+from pipeline.tasks.base import DEFAULT_WINDOW, EnvConfig
+
+FAST_SEEDS = (1, 0)  # seed 0 runs second, in an env that already ran seed 1; `collected` holds seed 0
+WINDOW_FRAMES, FRAME_STRIDE = 30, 4  # the default local window of the issue: 30 frames, one per 4 control steps
+WINDOW_STEPS = WINDOW_FRAMES * FRAME_STRIDE  # = 120
+
+
+def _expert(env, seed):
+    """One camera-less expert episode and the full simulator state (qpos: robot and objects) at its end."""
+    rec = run_episode(env, seed, ExpertDriver(), render=False)
+    return rec, np.array(env.sim.data.qpos)
+
+
+@pytest.fixture(scope="module", params=TASK_NAMES)
+def runs(request):
+    """Per task: one env and the expert episodes of FAST_SEEDS, run back to back in that env."""
+    env = make_task(request.param)
+    recs, qpos = {}, {}
+    for s in FAST_SEEDS:
+        recs[s], qpos[s] = _expert(env, s)
+    yield SimpleNamespace(name=request.param, env=env, recs=recs, qpos=qpos)
+    env.close()
+
+
+def test_window_defaults_are_the_issues():
+    """The gap test below is only meaningful if the library's defaults are the 30 x 4 of the issue."""
+    assert DEFAULT_WINDOW == WINDOW_FRAMES and EnvConfig().frame_stride == FRAME_STRIDE
+
+
+def test_expert_succeeds_without_cameras(runs):
+    for seed, rec in runs.recs.items():
+        info = rec.info
+        assert info["success"], f"{runs.name} seed {seed}: expert failed at stage {info['stages_done']}/{info['n_stages']}"
+        assert info["stages_done"] == info["n_stages"]
+        assert 0 < info["n_steps"] <= runs.env.horizon_steps
+        assert info["n_frames"] == 0 and len(rec.frames["frame_step"]) == 0  # render=False renders nothing
+        assert rec.steps["action"].shape == (info["n_steps"], 8)
+        assert np.all(np.isfinite(rec.steps["action"]))
+        assert set(np.unique(rec.steps["action"][:, 7])) <= {-1.0, 1.0}  # binary gripper (paper action space)
+
+
+def test_evidence_ends_outside_the_local_window(runs):
+    for seed, rec in runs.recs.items():
+        info = rec.info
+        start, end = info["evidence"]
+        decision = info["decision_step"]
+        assert decision is not None, f"{runs.name} seed {seed}: no decision step in the metadata"
+        assert 0 <= start < end <= decision < info["n_steps"], (start, end, decision, info["n_steps"])
+        assert decision - end > WINDOW_STEPS, f"{runs.name} seed {seed}: evidence [{start}, {end}) is within " \
+                                              f"{WINDOW_STEPS} steps of the decision at {decision}"
+
+
+def test_same_seed_same_actions(runs, collected):
+    """Seed 0 here (second in a reused env, no cameras) == seed 0 as collected (fresh worker env, cameras on)."""
+    store = EpisodeStore.open(collected / STORE_NAME)
+    [i] = [i for i, info in enumerate(store.infos()) if info["task"] == runs.name and info["seed"] == 0]
+    stored, rec = store.episode(i), runs.recs[0]
+    np.testing.assert_array_equal(rec.steps["action"], stored["action"])
+    np.testing.assert_array_equal(rec.steps["joint_pos"], stored["joint_pos"])
+    np.testing.assert_array_equal(rec.steps["stage"], stored["stage"])
+    assert rec.info["variant"] == stored["info"]["variant"]
+
+
+def test_different_seeds_differ(runs):
+    """Determinism must not come from ignoring the seed."""
+    a, b = (runs.recs[s].steps["action"] for s in FAST_SEEDS)
+    assert a.shape != b.shape or not np.array_equal(a, b)
+
+
+def test_open_loop_replay_reproduces_the_episode(runs):
+    ok = [s for s in FAST_SEEDS if runs.recs[s].info["success"]]
+    if not ok:
+        pytest.skip(f"{runs.name}: no successful expert episode to replay (test_expert_succeeds_* fails)")
+    seed = ok[0]
+    rec = runs.recs[seed]
+    replay = replay_actions(runs.env, seed, rec.steps["action"])
+    assert replay.info["success"]
+    assert replay.info["n_steps"] == rec.info["n_steps"]
+    np.testing.assert_array_equal(replay.steps["stage"], rec.steps["stage"])  # same stage at every step
+    # the stored actions are float32 (the expert's are float64): measured final-state error ~3e-8
+    np.testing.assert_allclose(np.array(runs.env.sim.data.qpos), runs.qpos[seed], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(replay.steps["joint_pos"], rec.steps["joint_pos"], rtol=0, atol=1e-5)
+
+
+def test_one_instruction_for_every_variant(runs):
+    """The instruction is one class-level string; over 16 seeds the memory variable takes several values while
+    the env's instruction stays that string (it cannot leak the answer)."""
+    cls, env = task_class(runs.name), runs.env
+    assert isinstance(cls.instruction, str) and cls.instruction.strip()
+    assert cls.memory_variable and cls.n_choices >= 2
+    values = set()
+    for seed in range(16):
+        env.reset_episode(seed)
+        mem = env.memory_info()
+        values.add(repr(mem["value"]))
+        assert env.instruction == cls.instruction
+        assert mem["memory_variable"] == cls.memory_variable
+        assert mem["chance"] == pytest.approx(1.0 / cls.n_choices)
+    assert len(values) >= 2, f"{runs.name}: 16 seeds gave only the memory value(s) {values}"
+
+
+def test_instruction_in_episode_info_is_the_same(runs):
+    assert {rec.info["instruction"] for rec in runs.recs.values()} == {task_class(runs.name).instruction}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_expert_100_seeds(name):
+    """>= 95% expert success over seeds 0..99, and the evidence outside the window in every episode."""
+    env = make_task(name)
+    wins, gaps = 0, []
+    for seed in range(100):
+        info = run_episode(env, seed, ExpertDriver(), render=False).info
+        wins += info["success"]
+        assert info["decision_step"] is not None, f"{name} seed {seed}: no decision step"
+        gaps.append(info["decision_step"] - info["evidence"][1])
+    env.close()
+    assert wins >= 95, f"{name}: expert succeeded on {wins}/100 seeds"
+    assert min(gaps) > WINDOW_STEPS, f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"
