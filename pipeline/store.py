@@ -149,7 +149,13 @@ class EpisodeStore:
         missing = [f"meta/{n}" for n in ("episode_ends", "frame_ends", *_META) if f"meta/{n}" not in g]
         if missing or "data" not in g:
             raise StoreError(f"{p} lacks {missing or ['data']}; the dataset is damaged, re-create it with `dimwam collect`")
-        return cls(g, p, mode)
+        try:
+            return cls(g, p, mode)
+        except StoreError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a junk chunk in the commit record fails inside zarr's codecs
+            raise StoreError(f"{p} is damaged: its commit record (meta/episode_ends, meta/frame_ends) cannot be read "
+                             f"({type(exc).__name__}: {exc}); re-create it with `dimwam collect`".replace("\n", " ")) from None
 
     def _load(self) -> None:
         """Read the commit record and index the data arrays."""
