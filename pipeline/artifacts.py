@@ -68,3 +68,31 @@ def load_encoder(path: Path):
     if model.encoder_id != meta["encoder_id"]:
         raise DimwamError(f"{path}: weights do not match the recorded encoder id; the encoder is damaged, refit it")
     return model
+
+
+def config_to_dict(cfg) -> dict:
+    """A (nested) frozen config dataclass as plain JSON data."""
+    return asdict(cfg)
+
+
+def config_from_dict(cls, d):
+    """Rebuild a nested config dataclass from `config_to_dict` output (tuples and Optional fields included)."""
+    import dataclasses
+    import types
+    import typing
+
+    def build(tp, v):
+        if v is None:
+            return None
+        origin = typing.get_origin(tp)
+        if origin in (typing.Union, types.UnionType):
+            inner = [a for a in typing.get_args(tp) if a is not type(None)]
+            return build(inner[0], v) if len(inner) == 1 else v
+        if dataclasses.is_dataclass(tp):
+            hints = typing.get_type_hints(tp)
+            return tp(**{f.name: build(hints[f.name], v[f.name]) for f in dataclasses.fields(tp) if f.name in v})
+        if origin is tuple or tp is tuple:
+            return tuple(v)
+        return v
+
+    return build(cls, d)

@@ -1,10 +1,10 @@
 """Training data from one or more zarr stores: episodes as segments of (latent frame, 4 actions).
 
-Segment k of an episode is the clean latent frame k (rendered at step k·stride, the observation before action
-k·stride) and the `stride` actions k·stride .. k·stride+stride-1 that follow it, which is LingBot-VA's "4 actions
-per latent frame" at the default stride of 4. The last segment's missing actions are padded with the final action
-and masked out of the action loss (`action_mask`). Actions are normalised per dimension to [-1, 1] with the
-min/max of the training data (`ActionNorm`), stored in every checkpoint so replay undoes it exactly.
+Frame k of an episode is rendered at step k·stride (the observation before action k·stride); the model groups
+the J = stride actions after each frame with it (dimwam/wam.py, "Segments"), LingBot-VA's "4 actions per latent
+frame" at the default stride of 4. The actions after the last frame are padded with the final action and masked
+out of the action loss (`action_mask`). Action bounds for normalisation come from the training data
+(`action_bounds`) and live in the model's buffers, so every checkpoint carries them.
 
 Only successful demonstrations are used for training. Datasets must share one latent space (the same encoder
 id): training on latents from different encoders would mix coordinates that mean different things.
@@ -19,9 +19,6 @@ import torch
 
 from pipeline.errors import DimwamError
 from pipeline.store import LATENT, EpisodeStore
-
-# Batch keys (one per tensor of an `Episode`, so stages and the model agree on names)
-LATENTS, ACTIONS, ACTION_MASK, INSTRUCTION = "latents", "actions", "action_mask", "instruction"
 
 
 def store_path(path: str | Path) -> Path:
@@ -53,52 +50,33 @@ def open_stores(paths, need_latents: bool = True) -> list[EpisodeStore]:
     return stores
 
 
-@dataclass
-class ActionNorm:
-    """Per-dimension affine map of actions to [-1, 1]; the gripper (already ±1) passes through unchanged."""
-
-    low: np.ndarray  # (A,)
-    high: np.ndarray  # (A,)
-
-    @classmethod
-    def fit(cls, actions: np.ndarray) -> "ActionNorm":
-        low, high = actions.min(0).astype(np.float64), actions.max(0).astype(np.float64)
-        low[-1], high[-1] = -1.0, 1.0  # gripper command is binary ±1
-        pad = np.maximum(1e-3, 0.05 * (high - low))  # headroom: rollouts may leave the demonstrated range a little
-        pad[-1] = 0.0
-        return cls(low - pad, high + pad)
-
-    def normalize(self, a):
-        return 2 * (a - self.low) / (self.high - self.low) - 1
-
-    def denormalize(self, a):
-        return (np.asarray(a) + 1) / 2 * (self.high - self.low) + self.low
-
-    def to_dict(self) -> dict:
-        return {"low": self.low.tolist(), "high": self.high.tolist()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ActionNorm":
-        return cls(np.asarray(d["low"]), np.asarray(d["high"]))
+def action_bounds(episodes: list["Episode"]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension min/max of the training actions, for `WorldActionModel.set_action_stats` (the gripper
+    command is ±1 by construction)."""
+    a = np.concatenate([e.actions.numpy() for e in episodes])
+    low, high = a.min(0), a.max(0)
+    low[-1], high[-1] = -1.0, 1.0
+    return low, high
 
 
 @dataclass
 class Episode:
-    """One training episode, segment-major. Letters: S segments, V cameras, C latent channels, h×w latent grid,
-    P actions per segment (= frame stride), A action dims."""
+    """One training episode. Letters: F frames (after the task's frame subsampling), V cameras, C latent
+    channels, h×w latent grid, Ta control steps, A action dims."""
 
-    latents: torch.Tensor  # (S, V, C, h, w)
-    actions: torch.Tensor  # (S, P, A) normalised
-    action_mask: torch.Tensor  # (S, P) bool, False on padding after the last real action
+    latents: torch.Tensor  # (F, V, C, h, w) standardised latents; frame k is observed before action J·k
+    actions: torch.Tensor  # (Ta, A) raw absolute joint targets + gripper, Ta = F·J (last segment padded)
+    action_mask: torch.Tensor  # (Ta,) bool, False on padding after the last real action
     instruction: str
     task: str
+    tmc: str
     seed: int
 
 
-def load_episodes(stores: list[EpisodeStore], norm: ActionNorm | None = None,
-                  successful_only: bool = True) -> tuple[list[Episode], ActionNorm]:
-    """All (successful) episodes of the stores in memory, with actions normalised by `norm` (fitted if None)."""
-    raw = []
+def load_episodes(stores: list[EpisodeStore], frame_subsample=lambda tmc: 1, successful_only: bool = True) -> list[Episode]:
+    """All (successful) episodes of the stores in memory. `frame_subsample(tmc)` keeps one rendered frame in n
+    (the paper's input-frame stride: 1 for M(1), 2 for M(n)); J = frame_stride · n actions per segment."""
+    episodes = []
     for s in stores:
         stride = int(s.attrs["frame_stride"])
         cams = list(s.attrs["cameras"])
@@ -107,23 +85,16 @@ def load_episodes(stores: list[EpisodeStore], norm: ActionNorm | None = None,
         for i, info in enumerate(s.infos()):
             if successful_only and not info["success"]:
                 continue
-            fs, ss = s.frame_slice(i), s.step_slice(i)
-            lat, act = lat_all[fs], act_all[ss]
+            n = int(frame_subsample(info["tmc"]))
+            lat = lat_all[s.frame_slice(i)][::n]
+            act = act_all[s.step_slice(i)]
             if lat.shape[1] != len(cams):
                 raise DimwamError(f"{s.path}: latents have {lat.shape[1]} cameras, attrs say {cams}; re-run encode")
-            raw.append((lat, act, stride, info))
-    if not raw:
+            need = lat.shape[0] * stride * n
+            mask = np.arange(need) < len(act)
+            act = np.concatenate([act, np.repeat(act[-1:], max(0, need - len(act)), 0)])[:need]
+            episodes.append(Episode(torch.from_numpy(np.asarray(lat, np.float32)), torch.from_numpy(act.astype(np.float32)),
+                                    torch.from_numpy(mask), info["instruction"], info["task"], info["tmc"], int(info["seed"])))
+    if not episodes:
         raise DimwamError("no successful episodes in the datasets; collect more with `dimwam collect`")
-    if norm is None:
-        norm = ActionNorm.fit(np.concatenate([a for _, a, _, _ in raw]))
-    episodes = []
-    for lat, act, stride, info in raw:
-        n_seg = lat.shape[0]
-        need = n_seg * stride
-        mask = np.arange(need) < len(act)
-        act = np.concatenate([act, np.repeat(act[-1:], max(0, need - len(act)), 0)])[:need]
-        a = norm.normalize(act).reshape(n_seg, stride, -1)  # (S, P, A)
-        episodes.append(Episode(torch.from_numpy(np.asarray(lat, np.float32)), torch.from_numpy(a.astype(np.float32)),
-                                torch.from_numpy(mask.reshape(n_seg, stride)), info["instruction"], info["task"],
-                                int(info["seed"])))
-    return episodes, norm
+    return episodes

@@ -44,14 +44,12 @@ def fit_frames(stores: list[EpisodeStore], limit: int = MAX_FIT_FRAMES, seed: in
 
 def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | None = None, force: bool = False,
                     progress: Callable[[int], None] | None = None, log: Callable[[str], None] = print) -> dict:
-    from dimwam.encoder import EncoderConfig, ImageAutoencoder, fit
+    from dimwam.encoder import ImageAutoencoder, fit
 
-    if preset not in FIT_STEPS:
-        import difflib
+    from dimwam.config import get_preset
 
-        close = difflib.get_close_matches(preset, FIT_STEPS, n=1)
-        raise DimwamError(f"unknown preset {preset!r}" + (f" (did you mean {close[0]}?)" if close else "")
-                          + f"; valid: {', '.join(FIT_STEPS)}")
+    enc_cfg = get_preset(preset).encoder
+    fit_steps = FIT_STEPS.get(preset, FIT_STEPS["default"])
     stores = open_stores(dirs, need_latents=False)
     stores = [EpisodeStore.open(s.path, mode="a") for s in stores]
     sizes = {int(s.attrs["image_size"]) for s in stores}
@@ -64,13 +62,17 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
     if encoder is not None or (enc_path.exists() and not force):
         model = load_encoder(enc_path)
         if model.cfg.image_size != size:
-            raise DimwamError(f"encoder {enc_path} takes {model.cfg.image_size} px images, the data has {size} px")
+            raise DimwamError(f"encoder {enc_path} takes {model.cfg.image_size} px images, the data has {size} px; "
+                              "fit one for this data with `dimwam encode DIR --force`")
         log(f"using encoder {enc_path} ({model.encoder_id})")
     else:
+        if enc_cfg.image_size != size:
+            raise DimwamError(f"preset {preset!r} expects {enc_cfg.image_size} px images but the data has {size} px; "
+                              f"collect with --image-size {enc_cfg.image_size} or pick the matching --preset")
         frames = fit_frames(stores)
-        model = ImageAutoencoder(EncoderConfig(image_size=size))
-        log(f"fitting encoder on {len(frames)} frames x {frames.shape[1]} cameras ({FIT_STEPS[preset]} steps)")
-        fitted = fit(model, frames, FIT_STEPS[preset])
+        model = ImageAutoencoder(enc_cfg)
+        log(f"fitting encoder on {len(frames)} frames x {frames.shape[1]} cameras ({fit_steps} steps)")
+        fitted = fit(model, frames, fit_steps)
         save_encoder(model, enc_path, {"fitted_on": [str(s.path) for s in stores], "preset": preset,
                                        "psnr": fitted.get("psnr")})
         log(f"saved encoder {enc_path} ({model.encoder_id})")

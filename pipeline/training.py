@@ -1,0 +1,235 @@
+"""The training loop of `dimwam train` (issue 5): one loop for DiM-WAM, its no-memory baseline and every ablation.
+
+Each optimiser step draws `batch_size × grad_accum` episode windows. A window is a random run of S segments of
+one episode; its row carries the episode from frame 0 up to the window's end, so `WorldActionModel.loss` writes
+memory from the episode's first segment and backpropagates through the last four writes of each segment
+(four-segment truncated BPTT, DESIGN.md §5). AdamW with linear warm-up, gradient clipping, gradient
+accumulation.
+
+Checkpoints (`CKPT/`): `weights.safetensors` (model, incl. the action bounds as buffers), `config.json` (the
+resolved preset, datasets, encoder id, tasks and instructions, env config), `state.pt` (optimizer, step) and
+`metrics.jsonl`, written to a temporary dir and renamed. Randomness is derived from (seed, step, rank) at every
+step, so `--resume` continues exactly: 2×N steps with a resume in between give the weights of 2N straight on CPU.
+
+Under `torchrun`, the model is wrapped in DistributedDataParallel (gloo on CPU, nccl on CUDA); each rank draws
+its own windows and rank 0 writes checkpoints.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from pipeline.artifacts import atomic_dir, config_from_dict, config_to_dict
+from pipeline.dataset import Episode, action_bounds
+from pipeline.errors import DimwamError
+
+CKPT_SCHEMA = 1
+
+
+def batch_windows(episodes: list[Episode], segments: int, n: int, gen: torch.Generator) -> dict:
+    """`n` random training windows as a `WorldActionModel.loss` batch (rows padded to the longest prefix)."""
+    from dimwam import wam as W
+
+    picks = torch.randint(0, len(episodes), (n,), generator=gen).tolist()
+    rows = []
+    for p in picks:
+        e = episodes[p]
+        F = e.latents.shape[0]
+        start = int(torch.randint(0, max(1, F - segments + 1), (1,), generator=gen))
+        rows.append((e, start, min(F, start + segments)))
+    Fm = max(stop for _, _, stop in rows)
+    J = episodes[0].actions.shape[0] // episodes[0].latents.shape[0]
+    lat = torch.zeros(n, Fm, *episodes[0].latents.shape[1:])
+    act = torch.zeros(n, Fm * J, episodes[0].actions.shape[1])
+    mask = torch.zeros(n, Fm * J, dtype=torch.bool)
+    for r, (e, start, stop) in enumerate(rows):
+        lat[r, :stop] = e.latents[:stop]
+        act[r, :stop * J] = e.actions[:stop * J]
+        mask[r, :stop * J] = e.action_mask[:stop * J]
+    return {W.LATENTS: lat, W.ACTIONS: act, W.ACTION_MASK: mask,
+            W.NUM_FRAMES: torch.tensor([stop for _, _, stop in rows]),
+            W.EPISODE_FRAMES: torch.tensor([e.latents.shape[0] for e, _, _ in rows]),
+            W.START: torch.tensor([start for _, start, _ in rows]),
+            W.INSTRUCTION: [e.instruction for e, _, _ in rows]}
+
+
+class _LossModule(torch.nn.Module):
+    """DDP wraps `forward`; the model's objective is `loss`, so forward calls it."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch, generator):
+        return self.model.loss(batch, generator=generator)
+
+
+@dataclass
+class RunInfo:
+    """What a checkpoint records beside the preset, and what `--resume` and replay check against."""
+
+    datasets: list[str]
+    encoder_id: str | None
+    encoder_path: str | None
+    tasks: list[str]
+    instructions: dict
+    env_config: dict
+    frame_subsample: dict  # tmc -> input-frame stride used in training
+
+
+def lr_at(step: int, lr: float, warmup: int) -> float:
+    return lr * min(1.0, (step + 1) / warmup) if warmup > 0 else lr
+
+
+def save_checkpoint(path: Path, model, opt, step: int, preset, run: RunInfo, metrics: list[dict]) -> None:
+    with atomic_dir(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp / "weights.safetensors"))
+        cfg = {"schema_version": CKPT_SCHEMA, "preset": config_to_dict(preset), "run": run.__dict__, "step": step}
+        (tmp / "config.json").write_text(json.dumps(cfg, indent=1))
+        torch.save({"optimizer": opt.state_dict(), "step": step}, tmp / "state.pt")
+        with open(tmp / "metrics.jsonl", "w") as f:
+            for m in metrics:
+                f.write(json.dumps(m) + "\n")
+
+
+def read_checkpoint_config(path: Path) -> dict:
+    cfg_file = Path(path) / "config.json"
+    if not (Path(path) / "weights.safetensors").exists() or not cfg_file.exists():
+        raise DimwamError(f"{path} is not a checkpoint (needs weights.safetensors and config.json); "
+                          "train one with `dimwam train DIR --out CKPT`")
+    cfg = json.loads(cfg_file.read_text())
+    if cfg.get("schema_version", 0) > CKPT_SCHEMA:
+        raise DimwamError(f"{path} was written by a newer dimwam (checkpoint schema {cfg['schema_version']} > "
+                          f"{CKPT_SCHEMA}); upgrade dimwam")
+    return cfg
+
+
+def load_model(path: Path, device: str = "cpu"):
+    """(model, preset, run info, step) from a checkpoint directory."""
+    from dimwam.config import Preset
+    from dimwam.wam import WorldActionModel
+
+    cfg = read_checkpoint_config(path)
+    preset = config_from_dict(Preset, cfg["preset"])
+    model = WorldActionModel(preset.model)
+    model.load_state_dict(load_file(str(Path(path) / "weights.safetensors")))
+    return model.to(device).eval(), preset, RunInfo(**cfg["run"]), int(cfg["step"])
+
+
+def _dist():
+    """(rank, world, device) and process-group set-up under torchrun."""
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    rank = int(os.environ.get("RANK", 0))
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    if world > 1 and not dist.is_initialized():
+        if dev == "cuda":
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+        dist.init_process_group("nccl" if dev == "cuda" else "gloo")
+    return rank, world, dev
+
+
+def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int | None = None, resume: bool = False,
+          checkpoint_every: int = 200, on_step: Callable[[dict], None] | None = None) -> dict:
+    """Train (or resume) into `out`; returns the last metrics row."""
+    from dimwam.wam import WorldActionModel
+
+    rank, world, dev = _dist()
+    tc = preset.train
+    total_steps = steps if steps is not None else tc.steps
+    model = WorldActionModel(preset.model)
+    model.set_action_stats(*action_bounds(episodes))
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    start, metrics = 0, []
+    if resume and (out / "weights.safetensors").exists():
+        cfg = read_checkpoint_config(out)
+        if cfg["preset"] != config_to_dict(preset) or cfg["run"]["encoder_id"] != run.encoder_id \
+                or sorted(cfg["run"]["datasets"]) != sorted(run.datasets):
+            raise DimwamError(f"--resume: {out} was trained with another preset, encoder or datasets; "
+                              "resume with the same options or train into a new --out")
+        model.load_state_dict(load_file(str(out / "weights.safetensors")))
+        state = torch.load(out / "state.pt", weights_only=False)
+        opt.load_state_dict(state["optimizer"])
+        start = int(state["step"])
+        metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
+    elif out.exists() and any(out.iterdir()) and not resume:
+        raise DimwamError(f"{out} exists and is not empty; pass --resume to continue it or choose another --out")
+    model.to(dev)
+    net = _LossModule(model)
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        net = DDP(net, find_unused_parameters=True)
+    model.train()
+    S = preset.model.objective.segments
+    last_good = start
+    row = metrics[-1] if metrics else {}
+    for step in range(start, total_steps):
+        t0 = time.perf_counter()
+        gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + step * 7919 + rank)
+        torch.manual_seed(tc.seed * 1_000_003 + step * 7919 + rank)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, tc.lr, tc.warmup)
+        opt.zero_grad(set_to_none=True)
+        sums: dict[str, float] = {}
+        segs = 0
+        for _ in range(tc.grad_accum):
+            batch = batch_windows(episodes, S, tc.batch_size, gen)
+            batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+            loss, terms = net(batch, gen)
+            (loss / tc.grad_accum).backward()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) / tc.grad_accum
+            segs += int((batch["num_frames"] - batch["start"]).sum())
+        if not math.isfinite(sums["total"]):
+            raise DimwamError(f"the loss became {sums['total']} at step {step}; the last good checkpoint "
+                              f"(step {last_good}) is kept in {out}; lower the learning rate (--lr) and --resume")
+        gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
+        opt.step()
+        dt = time.perf_counter() - t0
+        row = {"step": step + 1, **{f"loss_{k}": v for k, v in sums.items()}, "lr": opt.param_groups[0]["lr"],
+               "grad_norm": gnorm, "segments_per_s": segs * world / dt, "time_s": dt}
+        metrics.append(row)
+        if on_step is not None and rank == 0:
+            on_step(row)
+        if rank == 0 and ((step + 1) % checkpoint_every == 0 or step + 1 == total_steps):
+            save_checkpoint(out, model, opt, step + 1, preset, run, metrics)
+            last_good = step + 1
+    if rank == 0 and metrics:
+        plot_losses(metrics, out / "loss.png")
+    return row
+
+
+def plot_losses(metrics: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in metrics[0] if k.startswith("loss_")]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    steps = [m["step"] for m in metrics]
+    for k in keys:
+        ys = np.array([m.get(k, np.nan) for m in metrics], float)
+        w = max(1, len(ys) // 50)
+        smooth = np.convolve(ys, np.ones(w) / w, mode="valid")
+        ax.plot(steps[w - 1:], smooth, label=k[5:])
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,0 +1,47 @@
+"""`dimwam train`: DiM-WAM or one of its baselines/ablations on encoded datasets (issue 5)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from tqdm import tqdm
+
+
+def train(
+    dirs: List[Path] = typer.Argument(..., help="Encoded collection dirs (holding dataset.zarr with latents)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Checkpoint dir to write."),
+    preset: str = typer.Option("default", "--preset", help="debug | default | paper."),
+    memory: Optional[str] = typer.Option(None, "--memory", help="none (the LingBot-VA baseline) | 1x32 | 4x8 | 8x12; "
+                                         "default: the preset's own (8x12 for default and paper)."),
+    no_progress_head: bool = typer.Option(False, "--no-progress-head", help="Ablation: drop the progress objective."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps (default: the preset's)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+    checkpoint_every: int = typer.Option(200, "--checkpoint-every", help="Steps between checkpoints."),
+):
+    """Train the world action model with memory carried from each episode's first segment.
+
+    Reads: DIR/dataset.zarr latents and actions. Writes: OUT/weights.safetensors, OUT/config.json (resolved
+    preset, datasets, encoder id), OUT/state.pt (optimizer), OUT/metrics.jsonl (per-step losses, lr,
+    segments/s) and OUT/loss.png. Runs under torchrun (DDP) unchanged.
+    """
+    from pipeline.train_run import prepare
+
+    p, episodes, run = prepare(dirs, preset, memory, not no_progress_head)
+    from pipeline.training import train as run_training
+
+    total = steps if steps is not None else p.train.steps
+    bar = tqdm(total=total, desc=f"train {memory or 'preset memory'}", unit="step", dynamic_ncols=True)
+
+    def tick(row):
+        bar.n = row["step"]
+        bar.set_postfix(loss=f"{row['loss_total']:.3f}", seg_s=f"{row['segments_per_s']:.0f}")
+        bar.refresh()
+
+    try:
+        last = run_training(out, p, episodes, run, steps=steps, resume=resume, checkpoint_every=checkpoint_every,
+                            on_step=tick)
+    finally:
+        bar.close()
+    if last:
+        typer.echo(f"{out}: step {last['step']}, loss {last['loss_total']:.4f}")
