@@ -1,0 +1,164 @@
+"""The `dimwam` command line (STYLE.md item 9): the commands it exposes, their `--help`, and bad inputs.
+
+Every bad input must give exactly one line on stderr starting with `error:`, a non-zero exit, no traceback,
+and must not touch what was already committed. All of these fail before any simulation starts, so each
+subprocess costs only the interpreter start-up.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import pytest
+import typer
+
+from pipeline.collect import BAGS_NAME, STORE_NAME
+from pipeline.seeds import EVAL_SEED_BASE
+from pipeline.store import EpisodeStore
+from pipeline.tasks import TASK_NAMES
+from stages.cli import COMMANDS, app
+
+WIDE = {"COLUMNS": "200"}  # no wrapping inside rich's help boxes
+
+
+# --- commands and help ------------------------------------------------------------------------------------
+
+def test_app_exposes_exactly_the_documented_commands():
+    group = typer.main.get_command(app)
+    assert sorted(group.commands) == sorted(COMMANDS)
+
+
+def test_help_lists_every_command(cli):
+    proc = cli("--help", env=WIDE)
+    assert proc.returncode == 0, proc.stderr
+    for name in COMMANDS:
+        assert f" {name} " in proc.stdout, f"`dimwam --help` does not list {name}"
+
+
+def test_no_arguments_shows_help(cli):
+    proc = cli()
+    assert "collect" in proc.stdout + proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_command_help_says_what_it_reads_and_writes(cli, name):
+    proc = cli(name, "--help", env=WIDE)
+    assert proc.returncode == 0, proc.stderr
+    assert "Reads" in proc.stdout and "Writes" in proc.stdout, f"`dimwam {name} --help`:\n{proc.stdout}"
+
+
+# --- collect: bad inputs ----------------------------------------------------------------------------------
+
+def _collect(cli, out, *extra, task="put_back_block", n=1):
+    return cli("collect", "--task", task, "-n", n, "--out", out, "--workers", 0, *extra)
+
+
+def test_unknown_task_lists_the_valid_ones(cli, user_error, tmp_path):
+    line = user_error(_collect(cli, tmp_path / "o", task="put_back_blok"), "put_back_blok", "did you mean put_back_block")
+    for name in TASK_NAMES:
+        assert name in line
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("n", [0, -3])
+def test_episodes_must_be_positive(cli, user_error, tmp_path, n):
+    user_error(_collect(cli, tmp_path / "o", n=n), "--episodes", str(n))
+    assert not (tmp_path / "o").exists()
+
+
+def test_seeds_in_the_evaluation_range_are_refused(cli, user_error, tmp_path):
+    user_error(_collect(cli, tmp_path / "o", "--seed", EVAL_SEED_BASE - 1, n=5), f"{EVAL_SEED_BASE:d}", "evaluation")
+    user_error(_collect(cli, tmp_path / "o", "--seed", EVAL_SEED_BASE), "evaluation")
+    assert not (tmp_path / "o").exists()
+
+
+def _snapshot(out):
+    store = EpisodeStore.open(out / STORE_NAME)
+    return store.n_episodes, store.seeds().tolist(), sorted(p.name for p in (out / BAGS_NAME).iterdir())
+
+
+def _assert_untouched(out, before):
+    assert _snapshot(out) == before
+    assert EpisodeStore.open(out / STORE_NAME).verify(out / BAGS_NAME) == []
+
+
+def test_non_empty_out_without_resume_is_refused(cli, user_error, tmp_path, collected_copy):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    user_error(_collect(cli, other), str(other), "--resume")
+    assert [p.name for p in other.iterdir()] == ["notes.txt"]
+
+    before = _snapshot(collected_copy)  # a real collection: refused, and nothing in it lost
+    user_error(_collect(cli, collected_copy), "not empty", "--resume")
+    _assert_untouched(collected_copy, before)
+
+
+@pytest.mark.parametrize("extra, needle", [
+    ((), "not ['put_back_block']"),  # the collection holds every task, this asks for one
+    (("--image-size", "32"), "'image_size': 32"),
+    (("--cameras", "head"), "'cameras': ['head']"),
+    (("--frame-stride", "2"), "'frame_stride': 2"),
+])
+def test_resume_of_another_task_or_config_is_refused(cli, user_error, collected_copy, extra, needle):
+    before = _snapshot(collected_copy)
+    user_error(_collect(cli, collected_copy, "--resume", *extra), "--resume", needle, "another --out")
+    _assert_untouched(collected_copy, before)
+
+
+def test_unwritable_out_under_a_file(cli, user_error, tmp_path):
+    """A path below a regular file cannot be created, even by root (ENOTDIR)."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    user_error(_collect(cli, blocker / "out"), "cannot write", str(blocker / "out"))
+    assert blocker.read_text() == "x"
+
+
+def test_read_only_out_dir(cli, user_error, tmp_path):
+    """A directory without write permission; skipped where permissions are not enforced (root)."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        if os.access(ro, os.W_OK):
+            pytest.skip("running as root: permissions are not enforced, so a read-only dir cannot be simulated")
+        user_error(_collect(cli, ro / "out"), "cannot write")
+        assert list(ro.iterdir()) == []
+    finally:
+        ro.chmod(0o755)
+
+
+# --- info: bad inputs -------------------------------------------------------------------------------------
+
+def test_info_on_a_missing_path(cli, user_error, tmp_path):
+    user_error(cli("info", tmp_path / "nothing"), "does not exist", "dimwam collect")
+
+
+def test_info_on_a_garbage_directory(cli, user_error, tmp_path):
+    (tmp_path / "junk.bin").write_bytes(os.urandom(256))
+    user_error(cli("info", tmp_path), "not a zarr", "dimwam collect")
+
+
+def test_info_on_a_store_with_junk_in_its_commit_record(cli, user_error, collected_copy):
+    chunk = collected_copy / STORE_NAME / "meta" / "episode_ends" / "c" / "0"
+    assert chunk.is_file()
+    chunk.write_bytes(b"this is not a zstd chunk")
+    user_error(cli("info", collected_copy), "damaged", "episode_ends")
+
+
+def test_info_on_a_store_missing_its_commit_chunk(cli, collected_copy):
+    """The commit record's chunk is gone (e.g. a copy interrupted): `info` exits 1 and names the problem."""
+    shutil.rmtree(collected_copy / STORE_NAME / "meta" / "episode_ends" / "c")
+    proc = cli("info", collected_copy)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "problem" in proc.stdout and "meta/episode_ends" in proc.stdout, proc.stdout
+
+
+def test_info_on_a_store_with_a_missing_bag(cli, collected_copy):
+    first = EpisodeStore.open(collected_copy / STORE_NAME).infos()[0]["bag"]
+    shutil.rmtree(collected_copy / BAGS_NAME / first)
+    proc = cli("info", "--json", collected_copy)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    problems = json.loads(proc.stdout)["problems"]
+    assert len(problems) == 1 and first in problems[0]
