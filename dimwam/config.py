@@ -1,0 +1,248 @@
+"""Configurations of the world action model and its training, and the named presets (DESIGN.md §5, §7).
+
+Every knob is a field of a frozen dataclass with a one-line reason for its default; module-level configs live
+beside their code (EncoderConfig in encoder.py, BackboneConfig in backbone.py, FlowConfig in flow.py,
+MemoryConfig in memory.py) and are composed here. Presets are Python values looked up by name:
+
+    debug    tiny, seconds on a CPU: for tests and the end-to-end smoke test
+    default  one task's 50 demonstrations trained in <= 30 min on 2 CPU cores (timings in the docstring below)
+    paper    the paper's settings (Sec. IV implementation details), for a GPU
+
+Variants are configurations of the same code (DESIGN.md §5): `lingbot-va` (no memory), `1x32`, `4x8`, `8x12`
+(the paper's DiM-WAM) and `8x12-noprog` (no progress head). `get_preset("default/4x8")` or
+`get_preset("default", variant="4x8")`; a typo gets a "did you mean".
+
+Timings measured on this machine (2 CPU cores, torch 2.13 CPU) are in the report of issue 5 and in
+bench/train.py; the default preset's model/window were sized from them.
+"""
+
+import difflib
+from dataclasses import dataclass, field, replace
+
+from dimwam.backbone import BackboneConfig
+from dimwam.encoder import EncoderConfig
+from dimwam.flow import FlowConfig
+from dimwam.memory import MemoryConfig
+
+try:  # the user-facing error type (pipeline/errors.py); the model must not need the pipeline to import
+    from pipeline.errors import DimwamError as _PresetError
+except ImportError:  # pragma: no cover - the pipeline package is absent
+    _PresetError = ValueError
+
+
+class PresetError(_PresetError, ValueError):
+    """An unknown preset or variant name (a DimwamError, and a ValueError for library callers)."""
+
+
+@dataclass(frozen=True)
+class ObjectiveConfig:
+    """What `WorldActionModel.loss` computes (eq:complete_objective) and the training-time augmentations."""
+
+    lambda_div: float = 1e-3  # weight of L_div (Sec. IV: lambda_div = 1e-3)
+    lambda_prog: float = 1e-2  # weight of L_prog (Sec. IV: lambda_prog = 1e-2)
+    noisy_history_p: float = 0.5  # probability a sample's clean video history is re-noised (LingBot-VA, DESIGN §5)
+    kv_dropout: float = 0.3  # clean history tokens dropped from the attention context in training (Sec. IV)
+    truncation: int = 4  # memory writes a loss backpropagates into: four-segment truncated BPTT (Sec. IV)
+    segments: int = 16  # S: segments per training window processed by one transformer pass
+    skip_video_prob: float = 0.0  # noisy actions trained without their segment's video (Fast-WAM); 0 = LingBot-VA
+
+    def __post_init__(self):
+        for name in ("lambda_div", "lambda_prog"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("noisy_history_p", "skip_video_prob"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"ObjectiveConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0 <= self.kv_dropout < 1:
+            raise ValueError(f"ObjectiveConfig.kv_dropout must be in [0, 1), got {self.kv_dropout}")
+        if self.truncation < 1:
+            raise ValueError(f"ObjectiveConfig.truncation must be >= 1, got {self.truncation}")
+        if self.segments < 2:
+            raise ValueError(f"ObjectiveConfig.segments must be >= 2 (segment 0 carries no loss), got {self.segments}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The world action model: backbone + flow matching + optional DHEM (None = the LingBot-VA baseline)."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    memory: MemoryConfig | None = field(default_factory=lambda: MemoryConfig(dim=128, proj_dim=32))  # 8 x 12 DHEM
+    progress_head: bool = True  # the auxiliary progress objective (Sec. III-E); needs memory
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+
+    def __post_init__(self):
+        if self.memory is not None and self.memory.dim != self.backbone.d_model:
+            raise ValueError(f"memory.dim ({self.memory.dim}) must equal backbone.d_model ({self.backbone.d_model}): "
+                             "memory tokens are read into the backbone's attention")
+        if self.memory is None and self.progress_head:
+            raise ValueError("progress_head=True needs memory: the head reads the memory tokens (eq:progress_prediction)")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The optimisation loop (the stage `dimwam train` runs it)."""
+
+    lr: float = 3e-4  # AdamW learning rate; from scratch, so far above the paper's fine-tuning 1e-5
+    weight_decay: float = 0.01  # AdamW decoupled weight decay
+    batch_size: int = 4  # episode windows per step
+    grad_accum: int = 1  # micro-batches per optimiser step
+    steps: int = 2000  # optimiser steps
+    warmup: int = 100  # linear learning-rate warm-up steps
+    grad_clip: float = 1.0  # global gradient-norm clip (LingBot-VA clips at 2.0)
+    seed: int = 0  # torch seed of the run
+
+    def __post_init__(self):
+        for name in ("lr", "grad_clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("batch_size", "grad_accum", "steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.weight_decay < 0 or self.warmup < 0:
+            raise ValueError("TrainConfig.weight_decay and warmup must be >= 0")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """What the dataset must provide for this model."""
+
+    cameras: tuple[str, ...] = ("head", "front")  # no wrist view: it leaks the answer (paper Table I)
+    image_size: int = 64  # rendered frame size; the autoencoder's input
+    frame_stride: int = 4  # control steps per rendered frame (= actions per latent frame at stride 1)
+    stride_m1: int = 1  # input-frame subsampling for M(1) tasks (paper: 1)
+    stride_mn: int = 2  # input-frame subsampling for M(n) tasks (paper: 2)
+
+    def __post_init__(self):
+        if not self.cameras:
+            raise ValueError("DataConfig.cameras must name at least one camera")
+        for name in ("image_size", "frame_stride", "stride_m1", "stride_mn"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DataConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def stride(self, tmc: str) -> int:
+        """Frame subsampling for a task-memory category, "M(1)" or "M(n)"."""
+        if tmc not in ("M(1)", "M(n)"):
+            raise PresetError(f"unknown task-memory category {tmc!r}: expected 'M(1)' or 'M(n)'")
+        return self.stride_m1 if tmc == "M(1)" else self.stride_mn
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    encoder: EncoderConfig
+    model: ModelConfig
+    train: TrainConfig
+    data: DataConfig
+    variant: str | None = None  # which of VARIANTS this is; None = the preset's own DiM-WAM memory
+
+    def __post_init__(self):
+        b, e, d = self.model.backbone, self.encoder, self.data
+        if e.image_size != d.image_size:
+            raise ValueError(f"encoder.image_size ({e.image_size}) != data.image_size ({d.image_size})")
+        if (e.latent_channels, e.latent_size) != (b.latent_channels, b.latent_size):
+            raise ValueError(f"encoder latents {e.latent_channels}x{e.latent_size}x{e.latent_size} do not match the "
+                             f"backbone's {b.latent_channels}x{b.latent_size}x{b.latent_size}")
+        if b.cameras != len(d.cameras):
+            raise ValueError(f"backbone.cameras ({b.cameras}) != number of data cameras ({len(d.cameras)})")
+
+    def for_task(self, tmc: str) -> "Preset":
+        """The preset with the paper's stride for a task category: J = frame_stride x stride actions per segment."""
+        J = self.data.frame_stride * self.data.stride(tmc)
+        return replace(self, model=replace(self.model, backbone=replace(self.model.backbone, actions_per_segment=J)))
+
+
+# -----------------------------------------------------------------------------
+# variants: baselines and ablations as configurations (DESIGN.md §5, paper Table IV)
+
+MEMORY_SHAPES = {"none": None, "1x32": (1, 32), "4x8": (4, 8), "8x12": (8, 12)}  # banks x slots
+VARIANTS = {  # name -> (memory shape, progress head)
+    "lingbot-va": ("none", False),
+    "1x32": ("1x32", True),
+    "4x8": ("4x8", True),
+    "8x12": ("8x12", True),
+    "8x12-noprog": ("8x12", False),
+}
+
+
+def _lookup(table, name, what):
+    if name in table:
+        return table[name]
+    close = difflib.get_close_matches(name, list(table), n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise PresetError(f"unknown {what} {name!r}{hint} (known: {', '.join(table)})")
+
+
+def with_memory(preset: Preset, shape: str, progress_head: bool = True) -> Preset:
+    """Replace the memory by one of MEMORY_SHAPES ("none" is the LingBot-VA baseline, without progress head)."""
+    banks_slots = _lookup(MEMORY_SHAPES, shape, "memory shape")
+    m = preset.model
+    if banks_slots is None:
+        return replace(preset, model=replace(m, memory=None, progress_head=False))
+    base = m.memory or MemoryConfig(dim=m.backbone.d_model, proj_dim=max(8, m.backbone.d_model // 4))
+    memory = replace(base, banks=banks_slots[0], slots=banks_slots[1])
+    return replace(preset, model=replace(m, memory=memory, progress_head=progress_head))
+
+
+def with_variant(preset: Preset, variant: str) -> Preset:
+    shape, prog = _lookup(VARIANTS, variant, "variant")
+    return replace(with_memory(preset, shape, prog), variant=variant)
+
+
+# -----------------------------------------------------------------------------
+# presets
+
+
+def _debug() -> Preset:
+    D = 32
+    return Preset(
+        name="debug",
+        encoder=EncoderConfig(image_size=32, latent_channels=4, widths=(8, 16, 16)),  # 32 px -> 4 x 4 x 4
+        model=ModelConfig(
+            backbone=BackboneConfig(d_model=D, layers=2, heads=2, ffn_mult=2, latent_channels=4, latent_size=4,
+                                    patch=2, window=4, text_vocab=64, text_len=16, freq_dim=16),
+            flow=FlowConfig(steps_video=2, steps_action=2),
+            memory=MemoryConfig(banks=2, slots=4, dim=D, proj_dim=8, ffn_mult=2, progress_bins=4),
+            objective=ObjectiveConfig(segments=6),
+        ),
+        train=TrainConfig(lr=1e-3, batch_size=2, steps=20, warmup=2),
+        data=DataConfig(image_size=32),
+    )
+
+
+def _default() -> Preset:
+    return Preset(
+        name="default",
+        encoder=EncoderConfig(),
+        model=ModelConfig(),
+        train=TrainConfig(),
+        data=DataConfig(),
+    )
+
+
+def _paper() -> Preset:
+    D = 512  # a GPU-sized backbone; the paper fine-tunes the 5.3B LingBot-VA, which cannot be reproduced here
+    return Preset(
+        name="paper",
+        encoder=EncoderConfig(image_size=128, latent_channels=8, widths=(32, 64, 128)),  # 128 px -> 8 x 16 x 16
+        model=ModelConfig(
+            backbone=BackboneConfig(d_model=D, layers=12, heads=8, latent_size=16, window=30),  # window 30
+            memory=MemoryConfig(banks=8, slots=12, dim=D, proj_dim=128, progress_bins=10),  # 8 x 12, B = 10
+            objective=ObjectiveConfig(lambda_div=1e-3, lambda_prog=1e-2, kv_dropout=0.3, truncation=4, segments=30),
+        ),
+        train=TrainConfig(lr=1e-5, batch_size=1, grad_accum=10, steps=1500, warmup=0),  # Sec. IV
+        data=DataConfig(image_size=128, stride_m1=1, stride_mn=2),  # head + front, 128 x 128
+    )
+
+
+PRESETS = {"debug": _debug, "default": _default, "paper": _paper}
+
+
+def get_preset(name: str, variant: str | None = None) -> Preset:
+    """A preset by name, optionally as "preset/variant" or with variant=...; "did you mean" on typos."""
+    if "/" in name:
+        if variant is not None:
+            raise PresetError(f"give the variant once: {name!r} already names one, and variant={variant!r}")
+        name, variant = name.split("/", 1)
+    preset = _lookup(PRESETS, name, "preset")()
+    return with_variant(preset, variant) if variant is not None else preset

@@ -1,0 +1,446 @@
+"""The world action model: a LingBot-VA backbone with optional DHEM memory (paper Sec. III, DESIGN.md §5).
+
+`WorldActionModel.loss` is the teacher-forced training objective (eq:complete_objective) over windows of
+episodes; `WorldActionModel.stream` returns a `StreamingPolicy` for closed-loop use (eq:wam_conditioned_prediction)
+that runs the same network on a sliding-window KV cache of real observations and gives, on the same inputs and
+noise, the same predictions as the training forward (tests/test_wam.py checks it).
+
+Segments. An episode's frames are rendered every J control steps; frame k is the observation before action J k.
+Segment k holds latent frame k (block 2k) and the J actions that lead to it, J(k-1) .. J k - 1 (block 2k+1);
+segment 0's action chunk is a zero "cold start" chunk (as LingBot-VA's first chunk), carrying no loss. At decision
+segment i the model has observed frames 0..i-1 and executed actions up to J(i-1) - 1; it imagines frame i, writes
+the imagined frame into its cache as clean tokens, and denoises the next J actions J(i-1) .. J i - 1 (the ones that
+lead from the last real frame to the imagined one) while seeing it; so the noisy actions of segment k see the
+clean video of segment k, the model's own prediction at inference and the real frame in training (DESIGN §5).
+Memory M_i holds the writes of the real frames 0..i-1, i.e. everything observed; its readout conditions the noisy
+video and action tokens of segment i at RoPE coordinate pi_cur = i.
+
+Shape key: B batch, F frames of an episode prefix, S segments of a training window, V cameras, C latent channels,
+h x w latent size, J actions per segment, A action dim, Ta control steps, Lv video tokens per frame, D width,
+K banks, N slots, M = N K memory tokens, T instruction tokens, H heads, E head dim, P progress bins.
+
+Design choices (where the paper and DESIGN.md are silent):
+- Event features X_i (eq:bank_conditioned_extraction) are the backbone's patch embeddings of the real latent
+  frame i plus a learned embedding of the patch position: cheap enough to recompute from frame 0 of every episode
+  at every training step (the transformer's hidden states would need the whole episode history), and the position
+  embedding lets the position-blind attention pooling of the writer tell where in the image something is.
+- Four-segment truncated backpropagation: the loss at segment i has gradient into the last `truncation` memory
+  writes (frames i-4 .. i-1, the four latest real observations) and none into earlier ones. `memory_readouts`
+  runs the whole write chain without gradient, then recomputes the last four writes of every segment from the
+  detached state M_{i-4}; Algorithm 1 is deterministic, so the values are those of the full chain.
+- Noisy-history augmentation (p = 0.5, LingBot-VA): per sample, the clean video of the window is re-noised with a
+  level drawn per frame from the shifted lower half of the schedule, and that level feeds the clean tokens' adaLN.
+- Clean-KV dropout (0.3): each clean token of the window is dropped, independently, from the attention context of
+  the later segments' tokens (it stays visible inside its own segment, so no query loses all its keys).
+- Fast-WAM option: with skip_video_prob > 0, the noisy actions of a segment sometimes do not see its clean video,
+  which makes `predict(skip_video=True)` (no video denoising at test time) in distribution.
+- Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
+  e.g. 1%/99% quantiles as LingBot-VA); `loss` takes raw actions and `StreamingPolicy` returns raw actions.
+- Loss reductions: video MSE averaged per frame, then over segments; action MSE averaged over the valid actions
+  of each segment, then over segments (LingBot-VA's per-frame normalisation); both exclude segment 0.
+- Progress targets use i over the episode's T frames: y_i = min(floor(B i / (T - 1)), B - 1) (eq:progress_loss).
+"""
+
+from typing import NamedTuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, memory_mask
+from dimwam.config import ModelConfig
+from dimwam.flow import add_noise, euler_sample, sample_sigma
+from dimwam.memory import DHEM, MemoryReadout, MemoryState, diversity_loss, progress_targets, write_events
+
+# batch keys of `WorldActionModel.loss`
+LATENTS = "latents"  # (B, F, V, C, h, w) float: standardised latents of frames 0..F-1 of each episode
+ACTIONS = "actions"  # (B, Ta, A) float: raw actions by control step; frame k is observed before action J k
+ACTION_MASK = "action_mask"  # (B, Ta) bool, optional: True for real (not padded) actions
+NUM_FRAMES = "num_frames"  # (B,) long, optional: real frames per row (default F)
+EPISODE_FRAMES = "episode_frames"  # (B,) long, optional: frames of the whole episode (default NUM_FRAMES)
+START = "start"  # (B,) long, optional: first segment of each training window (default 0)
+INSTRUCTION = "instruction"  # str, or list of B str
+
+
+def action_blocks(actions, frames: int, J: int, mask=None):
+    """Group control-step actions into segments: block k = actions J(k-1) .. Jk - 1, block 0 = zeros.
+
+    actions (B, Ta, A), mask (B, Ta) bool or None -> blocks (B, F, J, A), valid (B, F, J) bool.
+    Actions after the last frame lead to no observed frame and are dropped; missing ones are padding.
+    """
+    B, Ta, A = actions.shape
+    need = (frames - 1) * J
+    mask = torch.ones(B, Ta, dtype=torch.bool, device=actions.device) if mask is None else mask.bool()
+    a = F.pad(actions, (0, 0, 0, max(0, need - Ta)))[:, :need]  # (B, (F-1) J, A)
+    m = F.pad(mask, (0, max(0, need - Ta)))[:, :need]  # (B, (F-1) J)
+    a = torch.cat([a.new_zeros(B, J, A), a], dim=1).reshape(B, frames, J, A)  # (B, F, J, A)
+    m = torch.cat([m.new_zeros(B, J), m], dim=1).reshape(B, frames, J)  # (B, F, J)
+    return a, m
+
+
+def _select(apply, new: MemoryState, old: MemoryState) -> MemoryState:
+    """Per batch row: new where apply (B,) else old."""
+    w = lambda x: apply.reshape(-1, *([1] * (x.dim() - 1)))  # noqa: E731
+    return MemoryState(*(torch.where(w(n), n, o) for n, o in
+                         zip((new.tokens, new.time, new.mass, new.valid), (old.tokens, old.time, old.mass, old.valid))))
+
+
+def _rows(state: MemoryState, keep) -> MemoryState:
+    """The batch rows of a state where keep (B,) is True."""
+    return MemoryState(state.tokens[keep], state.time[keep], state.mass[keep], state.valid[keep])
+
+
+class MemoryRead(NamedTuple):
+    """Memory readouts of S segments: tokens (B, S, M, D), positions (B, S, M), mask (B, S, M); state M_i as a
+    MemoryState of B S rows (gradient through the last writes); progress logits (B, S, P) or None."""
+
+    tokens: torch.Tensor
+    positions: torch.Tensor
+    mask: torch.Tensor
+    state: MemoryState
+    progress_logits: torch.Tensor | None
+
+
+class WorldActionModel(nn.Module):
+    """Backbone + optional DHEM; `loss` for training, `stream` for closed-loop prediction."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        b = cfg.backbone
+        self.backbone = Backbone(b)
+        self.dhem = DHEM(cfg.memory) if cfg.memory is not None else None
+        if self.dhem is not None:  # where-in-the-image of each event feature token (see the module docstring)
+            self.event_pos = nn.Parameter(torch.randn(b.tokens_per_frame, b.d_model) * 0.02)
+        self.register_buffer("action_low", -torch.ones(b.action_dim))
+        self.register_buffer("action_high", torch.ones(b.action_dim))
+
+    # --- actions
+
+    @torch.no_grad()
+    def set_action_stats(self, low, high):
+        """Per-dimension bounds (A,) mapped to -1 and +1, e.g. the 1% and 99% quantiles of the training actions."""
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        if low.shape != self.action_low.shape or high.shape != self.action_high.shape:
+            raise ValueError(f"action bounds must be ({self.cfg.backbone.action_dim},), got {tuple(low.shape)}, {tuple(high.shape)}")
+        # a constant dimension (e.g. a gripper never used) would divide by zero: give it a unit range
+        same = (high - low).abs() < 1e-6
+        self.action_low.copy_(torch.where(same, low - 1, low))
+        self.action_high.copy_(torch.where(same, high + 1, high))
+
+    def normalize_actions(self, a):
+        return 2 * (a - self.action_low) / (self.action_high - self.action_low) - 1
+
+    def denormalize_actions(self, a):
+        return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+
+    # --- memory
+
+    def event_features(self, latents):
+        """Real latent frames (B, F, V, C, h, w) -> memory event features X (B, F, Lv, D)."""
+        return self.backbone.embed_frames(latents) + self.event_pos
+
+    def memory_readouts(self, features, segments) -> MemoryRead:
+        """Memory M_i and its readout R_i for every segment i of `segments`, by truncated backpropagation.
+
+        features (B, F, Lv, D): event features of frames 0..F-1; segments (B, S) long with i <= F: M_i holds the
+        writes of frames 0..i-1. The loss at segment i reaches the writes of frames i-truncation .. i-1 only.
+        """
+        dhem, trunc = self.dhem, self.cfg.objective.truncation
+        tau = dhem.cfg.decay
+        B, Fr = features.shape[:2]
+        S = segments.shape[1]
+        cands = dhem.writer(features.flatten(0, 1)).unflatten(0, (B, Fr))  # (B, F, K, D) with gradient
+        first = (segments - trunc).clamp_min(0)  # (B, S) first write that carries gradient
+        chain = [dhem.init_state(B)]  # M_0 .. M_max(first), no gradient
+        with torch.no_grad():
+            detached = cands.detach()
+            for j in range(int(first.max())):
+                chain.append(write_events(chain[-1], detached[:, j], j, tau=tau))
+        rows = torch.arange(B, device=segments.device)[:, None]
+        stacked = [torch.stack([getattr(m, f) for m in chain], 1)[rows, first].flatten(0, 1)  # (B S, K, N, ...)
+                   for f in ("tokens", "time", "mass", "valid")]
+        state = MemoryState(*stacked)  # M_{i - trunc}, detached: the truncation boundary
+        for r in range(trunc):  # eq: Algorithm 1 applied to the last `trunc` real frames, with gradient
+            j = first + r  # (B, S) frame written at this step
+            cand = cands[rows, j.clamp(max=Fr - 1)].flatten(0, 1)  # (B S, K, D)
+            new = write_events(state, cand, j.flatten().to(cand.dtype), tau=tau)
+            state = _select((j < segments).flatten(), new, state)
+        readout: MemoryReadout = dhem.read(state, segments.flatten().float())  # eq:memory_readout, pi_cur = i
+        logits = dhem.progress(readout).unflatten(0, (B, S)) if self.cfg.progress_head else None
+        M = readout.tokens.shape[1]
+        return MemoryRead(readout.tokens.reshape(B, S, M, -1), readout.positions.reshape(B, S, M),
+                          readout.mask.reshape(B, S, M), state, logits)
+
+    # --- the teacher-forced forward
+
+    def denoise_window(self, frame, noisy_video, sigma_video, clean_video, clean_sigma, noisy_action, sigma_action,
+                       clean_action, text, text_mask, memory: MemoryRead | None = None, clean_keep=None,
+                       hide_video=None):
+        """One transformer pass over [noisy video | clean video | noisy action | clean action] of S segments.
+
+        frame (B, S) long: consecutive absolute segment indices (RoPE frame coordinates and pi_cur);
+        noisy_video, clean_video (B, S, V, C, h, w); sigma_video, clean_sigma (B, S) adaLN noise levels;
+        noisy_action, clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
+        memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
+        [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or
+        None: these segments' noisy actions do not see their clean video (Fast-WAM training).
+        Returns the velocity predictions of the noisy tokens: video (B, S, V, C, h, w), actions (B, S, J, A).
+        """
+        bb, c = self.backbone, self.cfg.backbone
+        B, S = frame.shape
+        seg = torch.arange(S, device=frame.device)  # window-relative segment ids for the mask
+        f = frame.float()
+        tok = cat_tokens([bb.video_tokens(noisy_video, sigma_video, f, seg, True),
+                          bb.video_tokens(clean_video, clean_sigma, f, seg, False),
+                          bb.action_tokens(noisy_action, sigma_action, f, seg, True),
+                          bb.action_tokens(clean_action, torch.zeros_like(sigma_action), f, seg, False)])
+        nv, na = S * c.tokens_per_frame, S * c.actions_per_segment
+        mask = block_mask(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy, c.window)[None]
+        if clean_keep is not None:  # clean-KV dropout, history only
+            keep = torch.ones(B, tok.x.shape[1], dtype=torch.bool, device=f.device)
+            keep[:, nv:2 * nv] = clean_keep[:, :nv]
+            keep[:, 2 * nv + na:] = clean_keep[:, nv:]
+            later = tok.segment[:, None] > tok.segment[None, :]  # (L, L)
+            mask = mask & ~(later[None] & ~keep[:, None, :])
+        if hide_video is not None:  # noisy actions of these segments without their own clean video
+            own = ((tok.noisy & tok.action)[:, None] & (~tok.noisy & ~tok.action)[None, :]
+                   & (tok.segment[:, None] == tok.segment[None, :]))  # (L, L)
+            mask = mask & ~(own[None] & hide_video[:, tok.segment][:, :, None])
+        mem = None
+        if memory is not None:
+            M = memory.tokens.shape[2]
+            mmask = memory_mask(tok.segment, tok.noisy, seg.repeat_interleave(M), memory.mask.flatten(1))  # (B, L, S M)
+            mask = torch.cat([mask.expand(B, -1, -1), mmask], dim=2)
+            mem = (memory.tokens.flatten(1, 2), memory.positions.flatten(1, 2))  # (B, S M, D), (B, S M)
+        hidden, _ = bb(tok, mask, text, text_mask, memory=mem)
+        return bb.video_head(hidden[:, :nv]), bb.action_head(hidden[:, 2 * nv:2 * nv + na])
+
+    def encode_instruction(self, instruction, batch: int):
+        """str or list of B str -> text (B, T, D), mask (B, T)."""
+        texts = [instruction] * batch if isinstance(instruction, str) else list(instruction)
+        if len(texts) != batch:
+            raise ValueError(f"got {len(texts)} instructions for a batch of {batch}")
+        ids, mask = self.backbone.tokenize(texts)
+        return self.backbone.text(ids), mask
+
+    # --- the objective
+
+    def loss(self, batch: dict, generator: torch.Generator | None = None):
+        """eq:complete_objective over a batch of episode windows -> (total, {term: detached scalar}).
+
+        batch: see the key constants at the top of this file. Each row is an episode prefix starting at frame 0
+        (memory is carried from there); the transformer sees the window of S = objective.segments segments from
+        batch[START]. generator draws the noise levels, noise and augmentation masks (CPU generator).
+        """
+        cfg, obj, bc = self.cfg, self.cfg.objective, self.cfg.backbone
+        lat = batch[LATENTS]
+        dev = lat.device
+        B, Fr = lat.shape[:2]
+        num_frames = batch.get(NUM_FRAMES, torch.full((B,), Fr)).to(dev)
+        episode_frames = batch.get(EPISODE_FRAMES, num_frames).to(dev)
+        start = batch.get(START, torch.zeros(B, dtype=torch.long)).to(dev)
+        S = min(obj.segments, Fr)
+        idx = start[:, None] + torch.arange(S, device=dev)  # (B, S) absolute segments of the window
+        in_episode = idx < num_frames[:, None]
+        idx = idx.clamp(max=Fr - 1)
+        seg_valid = in_episode & (idx >= 1)  # segment 0 predicts nothing anyone uses
+        rows = torch.arange(B, device=dev)[:, None]
+        z = lat[rows, idx]  # (B, S, V, C, h, w)
+        blocks, bvalid = action_blocks(self.normalize_actions(batch[ACTIONS].to(dev)), Fr, bc.actions_per_segment,
+                                       batch.get(ACTION_MASK))
+        a, a_valid = blocks[rows, idx], bvalid.to(dev)[rows, idx] & seg_valid[..., None]  # (B, S, J, A), (B, S, J)
+
+        def rand(*shape):
+            return torch.rand(shape, generator=generator).to(dev)
+
+        def randn(shape):
+            return torch.randn(shape, generator=generator).to(dev)
+
+        fl = cfg.flow
+        sv = sample_sigma((B, S), fl.shift_video, generator=generator).to(dev)  # one level per frame
+        sa = sample_sigma((B, S), fl.shift_action, generator=generator).to(dev)  # one level per action chunk
+        ev, ea = randn(z.shape), randn(a.shape)
+        renoise = rand(B) < obj.noisy_history_p  # noisy-history augmentation, per sample
+        cs = sample_sigma((B, S), fl.shift_video, high=fl.history_sigma_max, generator=generator).to(dev)
+        cs = torch.where(renoise[:, None], cs, torch.zeros_like(cs))
+        clean_video = add_noise(z, randn(z.shape), cs)
+        n_clean = S * (bc.tokens_per_frame + bc.actions_per_segment)
+        keep = rand(B, n_clean) >= obj.kv_dropout if obj.kv_dropout > 0 else None
+        hide = rand(B, S) < obj.skip_video_prob if obj.skip_video_prob > 0 else None
+        text, text_mask = self.encode_instruction(batch[INSTRUCTION], B)
+
+        mem = None
+        if self.dhem is not None:  # memory from the episode's first frame, up to the window's last segment
+            mem = self.memory_readouts(self.event_features(lat[:, :max(1, int(idx.max()))]), idx)
+        vv, va = self.denoise_window(idx, add_noise(z, ev, sv), sv, clean_video, cs, add_noise(a, ea, sa), sa, a,
+                                     text, text_mask, mem, keep, hide)
+
+        n_seg = seg_valid.sum().clamp_min(1)
+        l_video = ((vv - (ev - z)) ** 2).flatten(2).mean(-1)  # (B, S) per-frame MSE on the velocity
+        l_video = (l_video * seg_valid).sum() / n_seg
+        l_action = ((va - (ea - a)) ** 2).mean(-1) * a_valid  # (B, S, J) masked
+        has = a_valid.any(-1)  # (B, S)
+        l_action = ((l_action.sum(-1) / a_valid.sum(-1).clamp_min(1)) * has).sum() / has.sum().clamp_min(1)
+        total = l_video + l_action
+        terms = {"video": l_video, "action": l_action}
+        if mem is not None:
+            flat = seg_valid.flatten()
+            l_div = diversity_loss(_rows(mem.state, flat)) if flat.any() else total.new_zeros(())  # eq:diversity_loss
+            total = total + obj.lambda_div * l_div
+            terms["div"] = l_div
+            if mem.progress_logits is not None:  # eq:progress_loss
+                y = progress_targets(idx, episode_frames[:, None].expand(B, S), cfg.memory.progress_bins).to(dev)
+                l_prog = F.cross_entropy(mem.progress_logits.flatten(0, 1)[flat], y.flatten()[flat]) \
+                    if flat.any() else total.new_zeros(())
+                total = total + obj.lambda_prog * l_prog
+                terms["prog"] = l_prog
+        terms["total"] = total
+        return total, {k: v.detach() for k, v in terms.items()}
+
+    # --- inference
+
+    def stream(self, instruction, batch: int = 1) -> "StreamingPolicy":
+        """A closed-loop policy for `batch` parallel episodes of one instruction (or B instructions)."""
+        return StreamingPolicy(self, instruction, batch)
+
+
+class _CacheEntry(NamedTuple):
+    """Per-block (k, v) of one segment's clean tokens, each (B, H, n, E), with their mask metadata (n,)."""
+
+    kv: list
+    segment: torch.Tensor
+    action: torch.Tensor
+
+
+class StreamingPolicy:
+    """Chunk-wise autoregressive inference on a sliding-window KV cache of clean tokens, plus memory.
+
+    Per decision: `observe(latent_frame, actions_executed)` with the newest real frame and the J actions executed
+    since the previous one (None for the first frame), then `predict(...)` for the imagined next frame and the
+    next J actions. Memory tokens condition the noisy tokens only and never enter the cache.
+    """
+
+    def __init__(self, model: WorldActionModel, instruction, batch: int):
+        self.model, self.B = model, batch
+        self.cfg = model.cfg
+        with torch.no_grad():
+            self.text, self.text_mask = model.encode_instruction(instruction, batch)
+        self.cache: list[_CacheEntry] = []  # the last W-1 real segments
+        self.pred: _CacheEntry | None = None  # the imagined frame of the current decision, until the next observe
+        self.memory = model.dhem.init_state(batch) if model.dhem is not None else None
+        self.t = 0  # segments observed so far = index of the next segment
+
+    @property
+    def device(self):
+        return self.model.action_low.device
+
+    def _prefix(self, i, with_pred: bool):
+        """Cached clean keys/values visible from segment i: per-block (k, v) and their metadata."""
+        W = self.cfg.backbone.window
+        entries = [e for e in self.cache if e.segment[0] > i - W]
+        if with_pred and self.pred is not None:
+            entries.append(self.pred)
+        if not entries:
+            return None, torch.zeros(0, dtype=torch.long, device=self.device), torch.zeros(0, dtype=torch.bool, device=self.device)
+        kv = [(torch.cat([e.kv[l][0] for e in entries], 2), torch.cat([e.kv[l][1] for e in entries], 2))
+              for l in range(len(entries[0].kv))]
+        return kv, torch.cat([e.segment for e in entries]), torch.cat([e.action for e in entries])
+
+    def _run(self, tok: Tokens, i, with_pred: bool, readout: MemoryReadout | None):
+        """Run tokens of segment i against the cache (and memory if given) -> hidden (B, L, D), per-block kv."""
+        prefix, pseg, pact = self._prefix(i, with_pred)
+        kseg, kact = torch.cat([pseg, tok.segment]), torch.cat([pact, tok.action])
+        knoisy = torch.cat([torch.zeros_like(pact), tok.noisy])
+        mask = block_mask(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy, self.cfg.backbone.window)[None]
+        mem = None
+        if readout is not None:
+            M = readout.tokens.shape[1]
+            mseg = torch.full((M,), i, dtype=torch.long, device=self.device)
+            mask = torch.cat([mask.expand(self.B, -1, -1), memory_mask(tok.segment, tok.noisy, mseg, readout.mask)], 2)
+            mem = (readout.tokens, readout.positions)
+        return self.model.backbone(tok, mask, self.text, self.text_mask, prefix=prefix, memory=mem)
+
+    def _check_frame(self, latent_frame):
+        c = self.cfg.backbone
+        want = (self.B, c.cameras, c.latent_channels, c.latent_size, c.latent_size)
+        if tuple(latent_frame.shape) != want:
+            raise ValueError(f"latent_frame must be {want} (B, V, C, h, w), got {tuple(latent_frame.shape)}")
+
+    @torch.no_grad()
+    def observe(self, latent_frame, actions_executed=None):
+        """Write a real observation: latent frame (B, V, C, h, w) and the raw actions (B, J, A) executed since the
+        previous observation (None for the first frame). Fills the KV cache and writes the memory."""
+        m, c, i = self.model, self.cfg.backbone, self.t
+        self._check_frame(latent_frame)
+        dev = self.device
+        if i == 0:
+            if actions_executed is not None:
+                raise ValueError("the first observation has no executed actions before it: pass actions_executed=None")
+            a = torch.zeros(self.B, c.actions_per_segment, c.action_dim, device=dev)  # the cold-start chunk
+        else:
+            if actions_executed is None:
+                raise ValueError(f"observation {i} needs the {c.actions_per_segment} actions executed since the last one")
+            a = m.normalize_actions(torch.as_tensor(actions_executed, dtype=torch.float32, device=dev))
+            if tuple(a.shape) != (self.B, c.actions_per_segment, c.action_dim):
+                raise ValueError(f"actions_executed must be {(self.B, c.actions_per_segment, c.action_dim)}, got {tuple(a.shape)}")
+        z = latent_frame.to(dev).float()[:, None]  # (B, 1, V, C, h, w)
+        f = torch.full((self.B, 1), float(i), device=dev)
+        seg = torch.tensor([i], device=dev)
+        zero = torch.zeros(self.B, 1, device=dev)
+        bb = m.backbone
+        tok = cat_tokens([bb.video_tokens(z, zero, f, seg, False), bb.action_tokens(a[:, None], zero, f, seg, False)])
+        _, kv = self._run(tok, i, with_pred=False, readout=None)
+        self.cache.append(_CacheEntry(kv, tok.segment, tok.action))
+        self.cache = self.cache[-(c.window - 1):] if c.window > 1 else []
+        if m.dhem is not None:  # memory is written from real observations only
+            self.memory = m.dhem.write(self.memory, m.event_features(z)[:, 0], i)
+        self.pred = None
+        self.t += 1
+
+    @torch.no_grad()
+    def predict(self, steps_video: int | None = None, steps_action: int | None = None, skip_video: bool = False,
+                generator: torch.Generator | None = None):
+        """Imagine frame i and denoise the next J actions (eq:wam_conditioned_prediction).
+
+        Noise is drawn from `generator` (CPU), video first, then actions, each time (also when skip_video).
+        Returns (latents (B, V, C, h, w) or None when skip_video, raw actions (B, J, A), extras) with extras:
+        "segment" i, "memory" the MemoryState M_i, "readout", "progress" (B, P) probabilities or None,
+        "noise_video" and "noise_action".
+        """
+        m, c, fl, i = self.model, self.cfg.backbone, self.cfg.flow, self.t
+        if i == 0:
+            raise ValueError("observe() the first frame before predict()")
+        dev, B = self.device, self.B
+        steps_video = fl.steps_video if steps_video is None else steps_video
+        steps_action = fl.steps_action if steps_action is None else steps_action
+        noise_v = torch.randn((B, c.cameras, c.latent_channels, c.latent_size, c.latent_size), generator=generator).to(dev)
+        noise_a = torch.randn((B, c.actions_per_segment, c.action_dim), generator=generator).to(dev)
+        readout = m.dhem.read(self.memory, float(i)) if m.dhem is not None else None
+        f = torch.full((B, 1), float(i), device=dev)
+        seg = torch.tensor([i], device=dev)
+        bb = m.backbone
+        self.pred = None
+
+        latents = None
+        if not skip_video:
+            def velocity_video(x, sigma):
+                hidden, _ = self._run(bb.video_tokens(x[:, None], sigma[:, None], f, seg, True), i, False, readout)
+                return bb.video_head(hidden)[:, 0]
+
+            latents = euler_sample(velocity_video, noise_v, steps_video, fl.shift_video)  # (B, V, C, h, w)
+            tok = bb.video_tokens(latents[:, None], torch.zeros(B, 1, device=dev), f, seg, False)
+            _, kv = self._run(tok, i, False, None)  # the imagined frame as clean tokens, for the actions to see
+            self.pred = _CacheEntry(kv, tok.segment, tok.action)
+
+        def velocity_action(x, sigma):
+            hidden, _ = self._run(bb.action_tokens(x[:, None], sigma[:, None], f, seg, True), i, True, readout)
+            return bb.action_head(hidden)[:, 0]
+
+        actions = euler_sample(velocity_action, noise_a, steps_action, fl.shift_action)  # (B, J, A) normalised
+        progress = None
+        if readout is not None and self.cfg.progress_head:
+            progress = m.dhem.progress(readout).softmax(-1)
+        extras = {"segment": i, "memory": self.memory, "readout": readout, "progress": progress,
+                  "noise_video": noise_v, "noise_action": noise_a}
+        return latents, m.denormalize_actions(actions), extras

@@ -1,0 +1,314 @@
+"""Contract tests for dimwam/wam.py: the objective, truncated backpropagation through memory, the streaming policy
+(equal to the teacher-forced training forward), memory kept out of the KV cache, and a tiny overfit. Debug preset."""
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from dimwam.config import ModelConfig, get_preset
+from dimwam.memory import MemoryState
+from dimwam.wam import (
+    ACTION_MASK, ACTIONS, EPISODE_FRAMES, INSTRUCTION, LATENTS, NUM_FRAMES, START, WorldActionModel, action_blocks,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core machine
+    yield
+    torch.set_num_threads(n)
+
+
+DEBUG = get_preset("debug").model
+TEXT = "put the block back where it started"
+
+
+def _model(cfg: ModelConfig = DEBUG, seed=0) -> WorldActionModel:
+    """A debug model pushed away from its adaLN-Zero start, so every output depends on every input."""
+    torch.manual_seed(seed)
+    m = WorldActionModel(cfg)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return m.eval()
+
+
+def _latents(B, F, cfg=DEBUG, seed=0):
+    c = cfg.backbone
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(B, F, c.cameras, c.latent_channels, c.latent_size, c.latent_size, generator=g)
+
+
+def _frame(B, cfg=DEBUG, seed=0):
+    return _latents(B, 1, cfg, seed)[:, 0]
+
+
+# -----------------------------------------------------------------------------
+# segments and the objective
+
+
+def test_action_blocks_pair_each_frame_with_the_actions_leading_to_it():
+    J, F = 4, 3
+    actions = torch.arange(2 * 12 * 1, dtype=torch.float32).reshape(2, 12, 1)  # action t has value t (row 0)
+    blocks, valid = action_blocks(actions, F, J)
+    assert blocks.shape == (2, F, J, 1) and valid.shape == (2, F, J)
+    assert (blocks[:, 0] == 0).all() and not valid[:, 0].any()  # the cold-start chunk
+    assert blocks[0, 1, :, 0].tolist() == [0, 1, 2, 3] and blocks[0, 2, :, 0].tolist() == [4, 5, 6, 7]
+    assert valid[:, 1:].all()  # actions 8..11 follow the last frame and are dropped
+    short, v = action_blocks(actions[:, :6], F, J)  # too few actions: padding, marked invalid
+    assert v[0, 2].tolist() == [True, True, False, False]
+
+
+def _batch(B=2, F=9, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {LATENTS: _latents(B, F, seed=seed), ACTIONS: torch.randn(B, 4 * F, 8, generator=g), INSTRUCTION: TEXT}
+
+
+def test_loss_has_every_term_of_the_complete_objective_and_backpropagates():
+    m = WorldActionModel(DEBUG)
+    batch = _batch()
+    batch[START] = torch.tensor([0, 3])
+    total, terms = m.loss(batch, generator=torch.Generator().manual_seed(0))
+    assert set(terms) == {"video", "action", "div", "prog", "total"}
+    o = DEBUG.objective
+    expect = terms["video"] + terms["action"] + o.lambda_div * terms["div"] + o.lambda_prog * terms["prog"]
+    assert torch.allclose(total.detach(), expect) and torch.isfinite(total)  # eq:complete_objective
+    # adaLN-Zero start: v = 0, so L_video = E|e - x|^2 ~ 1 + E x^2 = 2, and L_prog = log(bins) for a uniform head
+    assert 1.5 < terms["video"] < 2.5 and abs(terms["prog"] - math.log(DEBUG.memory.progress_bins)) < 0.7
+    total.backward()
+    for name in ("backbone.video_out.weight", "backbone.action_out.weight", "dhem.writer.queries",
+                 "dhem.progress_head.proj.weight", "event_pos"):
+        assert m.get_parameter(name).grad is not None and m.get_parameter(name).grad.abs().sum() > 0, name
+
+
+def test_loss_respects_padding_and_episode_bounds():
+    m = WorldActionModel(DEBUG)
+    batch = _batch(F=9)
+    batch[NUM_FRAMES] = torch.tensor([9, 5])
+    batch[EPISODE_FRAMES] = torch.tensor([30, 5])
+    batch[START] = torch.tensor([3, 2])  # row 1's window runs past its last frame: those segments are padding
+    batch[ACTION_MASK] = torch.ones(2, 36, dtype=torch.bool)
+    total, terms = m.loss(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(total)
+    batch2 = dict(batch)
+    batch2[LATENTS] = batch[LATENTS].clone()
+    batch2[LATENTS][1, 5:] = 1e3  # frames past row 1's end must not matter
+    total2, _ = m.loss(batch2, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(total, total2)
+
+
+def test_baseline_without_memory_has_only_denoising_terms():
+    cfg = get_preset("debug/lingbot-va").model
+    m = WorldActionModel(cfg)
+    assert m.dhem is None
+    total, terms = m.loss(_batch(), generator=torch.Generator().manual_seed(0))
+    assert set(terms) == {"video", "action", "total"}
+    total.backward()
+    noprog = WorldActionModel(get_preset("debug/8x12-noprog").model)
+    assert set(noprog.loss(_batch())[1]) == {"video", "action", "div", "total"}
+
+
+# -----------------------------------------------------------------------------
+# four-segment truncated backpropagation through memory
+
+
+def test_loss_at_segment_i_reaches_the_last_four_memory_writes_only():
+    # 8 slots: with <= 7 writes Algorithm 1 never discards or merges, so every write in reach must get gradient
+    cfg = replace(DEBUG, memory=replace(DEBUG.memory, slots=8))
+    m = _model(cfg)
+    F, i = 9, 7
+    feats = m.event_features(_latents(1, F, cfg)).detach().requires_grad_(True)  # (1, F, Lv, D)
+    read = m.memory_readouts(feats, torch.tensor([[i]]))
+    (read.tokens * torch.randn_like(read.tokens)).sum().backward()
+    g = feats.grad.abs().flatten(2).sum(-1)[0]  # (F,) gradient reaching each frame's write
+    trunc = cfg.objective.truncation
+    assert (g[i - trunc:i] > 0).all()  # frames i-4 .. i-1 (the 4 latest real observations)
+    assert (g[:i - trunc] == 0).all()  # nothing before: the truncation boundary
+    assert (g[i:] == 0).all()  # nor from the future
+
+
+def test_truncation_holds_for_every_segment_of_a_window():
+    m = _model()
+    F = 10
+    feats = m.event_features(_latents(1, F)).detach().requires_grad_(True)
+    segs = torch.arange(1, F)[None]
+    read = m.memory_readouts(feats, segs)
+    for s, i in enumerate(segs[0].tolist()):
+        feats.grad = None
+        read.tokens[0, s].sum().backward(retain_graph=True)
+        g = feats.grad.abs().flatten(2).sum(-1)[0]
+        assert (g[:max(0, i - 4)] == 0).all() and (g[i:] == 0).all(), i
+        assert g[max(0, i - 4):i].sum() > 0, i  # (a single write may get none: Algorithm 1 can discard it)
+
+
+def test_truncated_chain_has_the_values_of_the_full_chain():
+    m = _model()
+    F = 10
+    feats = m.event_features(_latents(2, F))
+    read = m.memory_readouts(feats, torch.arange(F)[None].expand(2, F))
+    with torch.no_grad():
+        state = m.dhem.init_state(2)
+        for j in range(F - 1):
+            state = m.dhem.write(state, feats[:, j], j)
+    last = read.state.tokens.reshape(2, F, *read.state.tokens.shape[1:])[:, -1]
+    assert torch.allclose(last, state.tokens, atol=1e-5)
+    assert torch.equal(read.state.valid.reshape(2, F, *state.valid.shape[1:])[:, -1], state.valid)
+
+
+# -----------------------------------------------------------------------------
+# streaming == teacher-forced training forward
+
+
+def _teacher_forced(m, Z, blocks, noise_v, noise_a, hide_video=None):
+    """The training forward at sigma = 1 on given latents/actions/noise -> one-step predictions (latents, actions)."""
+    B, F = Z.shape[:2]
+    frame = torch.arange(F)[None].expand(B, F)
+    ones, zeros = torch.ones(B, F), torch.zeros(B, F)
+    text, tmask = m.encode_instruction(TEXT, B)
+    with torch.no_grad():
+        mem = m.memory_readouts(m.event_features(Z), frame) if m.dhem is not None else None
+        vv, va = m.denoise_window(frame, noise_v, ones, Z, zeros, noise_a, ones, blocks, text, tmask, mem,
+                                  hide_video=hide_video)
+    return noise_v - vv, m.denormalize_actions(noise_a - va), mem  # x = e - v(e, 1): one Euler step from s = 1
+
+
+@pytest.mark.parametrize("variant", ["debug", "debug/lingbot-va"])
+def test_streaming_predictions_equal_the_training_forward(variant):
+    cfg = get_preset(variant).model
+    m = _model(cfg)
+    m.set_action_stats(torch.linspace(-2, 0, 8), torch.linspace(1, 3, 8))  # a non-trivial normalisation
+    B, F = 2, 8  # F > window (4): the cache slides
+    assert F > cfg.backbone.window
+    g = torch.Generator().manual_seed(1)
+    executed = torch.randn(F, B, 4, 8, generator=torch.Generator().manual_seed(2))
+    policy = m.stream(TEXT, batch=B)
+    policy.observe(_frame(B, cfg))
+    Z, NV, NA, A, extras = [_frame(B, cfg)], [torch.zeros_like(_frame(B, cfg))], [torch.zeros(B, 4, 8)], [], []
+    for i in range(1, F):
+        z, a, ex = policy.predict(steps_video=1, steps_action=1, generator=g)
+        Z.append(z), NV.append(ex["noise_video"]), NA.append(ex["noise_action"]), A.append(a), extras.append(ex)
+        policy.observe(z, executed[i])  # observe the imagined frame, so the training forward can see the same inputs
+    Z, NV, NA = torch.stack(Z, 1), torch.stack(NV, 1), torch.stack(NA, 1)
+    blocks = torch.cat([torch.zeros(B, 1, 4, 8), m.normalize_actions(executed[1:].transpose(0, 1))], 1)
+    pz, pa, mem = _teacher_forced(m, Z, blocks, NV, NA)
+    assert torch.allclose(pz[:, 1:], Z[:, 1:], atol=1e-4), (pz[:, 1:] - Z[:, 1:]).abs().max()
+    assert torch.allclose(pa[:, 1:], torch.stack(A, 1), atol=1e-4), (pa[:, 1:] - torch.stack(A, 1)).abs().max()
+    assert (Z[:, 1:] - NV[:, 1:]).abs().mean() > 1e-2  # the velocity is not trivially zero
+    if mem is not None:  # the memory the policy conditioned on at its last decision is M_{F-1} of training
+        last = mem.state.tokens.reshape(B, F, *mem.state.tokens.shape[1:])[:, -1]
+        assert torch.allclose(extras[-1]["memory"].tokens, last, atol=1e-5)
+        p = extras[-1]["progress"]
+        assert p.shape == (B, cfg.memory.progress_bins) and torch.allclose(p.sum(-1), torch.ones(B))
+
+
+def test_skip_video_equals_training_with_the_video_hidden_from_actions():
+    m = _model()
+    B, F = 2, 6
+    real = _latents(B, F, seed=3)
+    executed = torch.randn(F, B, 4, 8, generator=torch.Generator().manual_seed(2))
+    g = torch.Generator().manual_seed(1)
+    policy = m.stream(TEXT, batch=B)
+    policy.observe(real[:, 0])
+    NA, A = [torch.zeros(B, 4, 8)], []
+    for i in range(1, F):
+        z, a, ex = policy.predict(steps_action=1, skip_video=True, generator=g)
+        assert z is None and policy.pred is None
+        NA.append(ex["noise_action"]), A.append(a)
+        policy.observe(real[:, i], executed[i])
+    blocks = torch.cat([torch.zeros(B, 1, 4, 8), m.normalize_actions(executed[1:].transpose(0, 1))], 1)
+    _, pa, _ = _teacher_forced(m, real, blocks, torch.zeros_like(real), torch.stack(NA, 1),
+                               hide_video=torch.ones(B, F, dtype=torch.bool))
+    assert torch.allclose(pa[:, 1:], torch.stack(A, 1), atol=1e-4)
+
+
+def test_memory_tokens_never_enter_the_kv_cache():
+    m = _model()
+    c = DEBUG.backbone
+    B = 2
+    pa, pb = m.stream(TEXT, batch=B), m.stream(TEXT, batch=B)
+    preds = []
+    for i in range(6):
+        acts = None if i == 0 else torch.randn(B, 4, 8, generator=torch.Generator().manual_seed(i))
+        for p in (pa, pb):
+            p.observe(_frame(B, seed=10 + i), acts)
+        # scramble b's memory: the cache must not notice, the noisy tokens must
+        pb.memory = MemoryState(pb.memory.tokens + torch.randn_like(pb.memory.tokens), pb.memory.time,
+                                pb.memory.mass, pb.memory.valid)
+        preds.append([p.predict(generator=torch.Generator().manual_seed(0)) for p in (pa, pb)])
+    for ea, eb in zip(pa.cache, pb.cache):
+        assert ea.segment.numel() == c.tokens_per_frame + c.actions_per_segment  # one segment's clean tokens only
+        for (ka, va), (kb, vb) in zip(ea.kv, eb.kv):
+            assert ka.shape[2] == c.tokens_per_frame + c.actions_per_segment
+            assert torch.equal(ka, kb) and torch.equal(va, vb)
+    assert pa.pred.segment.numel() == c.tokens_per_frame  # the imagined frame: video tokens only
+    assert len(pa.cache) == c.window - 1  # sliding window of real segments
+    (za, aa, _), (zb, ab, _) = preds[-1]
+    assert not torch.allclose(za, zb) and not torch.allclose(aa, ab)  # memory does condition the prediction
+
+
+def test_stream_checks_its_inputs():
+    m = WorldActionModel(DEBUG)
+    p = m.stream(TEXT, batch=2)
+    with pytest.raises(ValueError, match="observe"):
+        p.predict()
+    with pytest.raises(ValueError, match="first observation"):
+        p.observe(_frame(2), torch.zeros(2, 4, 8))
+    with pytest.raises(ValueError, match="latent_frame"):
+        p.observe(_frame(1))
+    p.observe(_frame(2))
+    with pytest.raises(ValueError, match="needs the 4 actions"):
+        p.observe(_frame(2))
+    z, a, ex = p.predict()
+    assert z.shape == _frame(2).shape and a.shape == (2, 4, 8) and ex["segment"] == 1
+
+
+def test_action_normalisation_roundtrip_and_constant_dims():
+    m = WorldActionModel(DEBUG)
+    low, high = torch.linspace(-3, 0, 8), torch.linspace(1, 4, 8)
+    high[7] = low[7]  # a constant dimension
+    m.set_action_stats(low, high)
+    a = torch.randn(5, 8)
+    assert torch.allclose(m.denormalize_actions(m.normalize_actions(a)), a, atol=1e-5)
+    assert torch.allclose(m.normalize_actions(low)[:7], -torch.ones(7))
+    assert torch.allclose(m.normalize_actions(high)[:7], torch.ones(7))
+
+
+# -----------------------------------------------------------------------------
+# a tiny overfit
+
+
+def _synthetic(B=2, F=10, seed=0):
+    """Episodes whose frames drift smoothly (predictable from history) and whose actions follow the frames."""
+    c = DEBUG.backbone
+    g = torch.Generator().manual_seed(seed)
+    phase = torch.rand(B, 1, c.cameras, c.latent_channels, c.latent_size, c.latent_size, generator=g) * 6.28
+    k = torch.arange(F).float().reshape(1, F, 1, 1, 1, 1)
+    lat = torch.sin(phase + 0.3 * k)
+    t = torch.arange(4 * F).float()[None, :, None]
+    act = torch.sin(0.05 * t + torch.arange(8).float() + torch.arange(B).float()[:, None, None])
+    return {LATENTS: lat, ACTIONS: act, INSTRUCTION: TEXT}
+
+
+def test_tiny_overfit():
+    torch.manual_seed(0)
+    m = WorldActionModel(DEBUG)
+    batch = _synthetic()
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    hist = []
+    for _ in range(150):
+        total, terms = m.loss(batch, generator=g)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        hist.append({k: v.item() for k, v in terms.items()})
+    first = {k: sum(h[k] for h in hist[:10]) / 10 for k in hist[0]}
+    last = {k: sum(h[k] for h in hist[-10:]) / 10 for k in hist[0]}
+    # measured: total 2.7 -> 0.5, video 2.0 -> 0.36, action 1.2 -> 0.15, progress 1.0 -> 0.34
+    assert last["total"] < first["total"] / 4, (first, last)
+    assert last["video"] < first["video"] / 3, (first, last)
+    assert last["action"] < first["action"] / 5, (first, last)
+    assert last["prog"] < first["prog"] / 2, (first, last)
