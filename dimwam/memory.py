@@ -37,6 +37,7 @@ Design choices (where the paper is silent or we had to pick):
 - A bank with no valid slot has bank mean 0 and contributes 0 to the diversity loss.
 """
 
+import functools
 from dataclasses import dataclass, replace
 from enum import IntEnum
 from typing import NamedTuple
@@ -127,14 +128,47 @@ class MemoryState:
 
 
 class Branch(IntEnum):
-    """The return path of Algorithm 1 a bank took, as reported by write_events(..., return_branch=True)."""
+    """Algorithm 1's return paths, in the order its conditions are tested (write_events relies on it)."""
 
-    INIT = 0  # uninitialised bank: fill all slots with the event, slot 0 is the anchor
-    REPLACE_LATEST = 1  # latest slot is an initialisation duplicate (t_N = t_1): overwrite it
-    EVICT_DUPLICATE = 2  # a middle initialisation duplicate: remove it, compact, move e_N to N-1, write at N
-    FILL_INVALID = 3  # an invalid middle slot: move e_N there, write at N
-    DISCARD = 4  # rho_new >= rho(p*, q*): keep the bank unchanged
-    MERGE = 5  # merge (p*, q*), compact, move e_N to N-1, write at N
+    INIT = 0  # uninitialised bank: fill all slots with e_new, slot 0 is the anchor
+    REPLACE_LATEST = 1  # the latest slot is an initialisation duplicate (t_N = t_1): e_N <- e_new
+    EVICT_DUPLICATE = 2  # a middle initialisation duplicate: remove it, compact, e_N to N-1, e_new at N
+    FILL_INVALID = 3  # an invalid middle slot: e_N moves there, e_new at N
+    DISCARD = 4  # rho_new >= rho(p*, q*): the bank stays unchanged
+    MERGE = 5  # fuse (p*, q*), compact, e_N to N-1, e_new at N
+
+
+# which slot parameter each branch takes, as an index into [pair p*, duplicate r, hole f] (0 when unused)
+_PARAM_OF_BRANCH = torch.tensor([0, 0, 1, 2, 0, 0])
+
+
+@functools.lru_cache(maxsize=None)
+def _return_paths(N: int, device: torch.device) -> torch.Tensor:
+    """Algorithm 1's return paths as slot maps into a bank's pool [slot 0, ..., slot N-1, e_new, e_pq].
+
+    Returns (len(Branch), N-2, N) long: row [b, j] says where each slot of the updated bank comes from on
+    branch b with slot parameter j, the position in the middle of the duplicate r, the hole f or the pair p*
+    (r = f = p* = j + 1); branches without a parameter repeat their one row.
+    """
+    keep, NEW, MERGED = list(range(N)), N, N + 1
+    rows = {
+        Branch.INIT: lambda j: [NEW] * N,
+        Branch.REPLACE_LATEST: lambda j: keep[:-1] + [NEW],
+        Branch.EVICT_DUPLICATE: lambda r: keep[:r] + keep[r + 1:] + [NEW],  # e_N lands in N-2
+        Branch.FILL_INVALID: lambda f: keep[:f] + [N - 1] + keep[f + 1:-1] + [NEW],
+        Branch.DISCARD: lambda j: keep,
+        Branch.MERGE: lambda p: keep[:p] + [MERGED] + keep[p + 2:] + [NEW],  # e_N lands in N-2 (p* <= N-3)
+    }
+    return torch.tensor([[rows[b](j + 1) for j in range(N - 2)] for b in Branch], device=device)
+
+
+@functools.lru_cache(maxsize=None)
+def _bank_rows(B: int, K: int, device: torch.device) -> torch.Tensor:
+    return torch.arange(B * K, device=device).view(B, K, 1)  # (B, K, 1) flat bank index
+
+
+def _priority(cos, dt, tau):
+    return (1 + cos) * 0.5 * torch.exp(dt.abs() * (-1 / tau))  # eq:merge_priority
 
 
 def merge_priority(m_p, m_q, t_p, t_q, tau):
@@ -142,90 +176,85 @@ def merge_priority(m_p, m_q, t_p, t_q, tau):
 
     m_p, m_q (..., D); t_p, t_q (...). Also the novelty test of eq:new_event_redundancy.
     """
-    cos = (m_p * m_q).sum(-1) / (m_p.norm(dim=-1) * m_q.norm(dim=-1)).clamp_min(EPS)
-    return (1 + cos) / 2 * torch.exp(-(t_p - t_q).abs() / tau)
+    cos = torch.linalg.vecdot(m_p, m_q) / (m_p.norm(dim=-1) * m_q.norm(dim=-1)).clamp_min(EPS)
+    return _priority(cos, t_p - t_q, tau)
 
 
 def _first_true(x):
-    """Index of the first True along the last dim (0 when none), and whether any is True."""
-    return x.to(torch.uint8).argmax(dim=-1), x.any(dim=-1)
+    """Index of the first True along the last dim (0 when none)."""
+    return x.to(torch.uint8).argmax(dim=-1)
 
 
 def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=False):
-    """Update every bank with its candidate event (u, t, 1, 1) by Algorithm 1. Pure: no parameters.
+    """Update every bank with its candidate event e_new = (u, t, 1, 1) by Algorithm 1. Pure: no parameters.
 
     state: MemoryState (B, K, N, D); candidates (B, K, D), the bank-conditioned features u~; t the segment
     index, an int/float or a (B,) tensor; tau the decay of eq:merge_priority (default N - 1).
     Returns the new MemoryState in the candidates' dtype, and with return_branch also a (B, K) long tensor of
-    `Branch` codes. Every branch is computed for every bank and one is selected per bank, so there is no
-    Python loop over banks or slots; gradients reach the candidates through gathers and weighted means.
+    `Branch` codes. All tests are evaluated for every bank at once and each bank's return path is one row of
+    `_return_paths`, so there is no Python loop over banks or slots; gradients reach the candidates through
+    row gathers and the weighted mean of eq:mass_merge.
     """
     B, K, N, D = state.tokens.shape
     if candidates.shape != (B, K, D):
         raise ValueError(f"candidates must be {(B, K, D)}, got {tuple(candidates.shape)}")
     tau = float(N - 1) if tau is None else float(tau)
     dtype, device = candidates.dtype, candidates.device
-    tok, time, mass = (x.to(dtype=dtype, device=device) for x in (state.tokens, state.time, state.mass))
-    valid = state.valid.to(device)
-    t_new = torch.as_tensor(t, dtype=dtype, device=device).expand(B)[:, None].expand(B, K)  # (B, K)
+    if state.tokens.dtype != dtype or state.tokens.device != device:
+        state = state.to(device=device, dtype=dtype)
+    tok, time, mass, valid = state.tokens, state.time, state.mass, state.valid
+    t_new = torch.as_tensor(t, dtype=dtype, device=device).expand(B)[:, None, None].expand(B, K, 1)  # (B, K, 1)
 
-    # which branch of Algorithm 1 applies, per bank
-    initialized = valid[..., 0]  # (B, K)
-    duplicate = valid & (time == time[..., :1])  # (B, K, N) initialisation duplicates, t_r = t_1
-    latest_duplicate = duplicate[..., -1]  # (B, K)
-    dup_slot, has_dup = _first_true(duplicate[..., 1:-1])  # (B, K) first middle duplicate
-    hole_slot, has_hole = _first_true(~valid[..., 1:-1])  # (B, K) first invalid middle slot
-    dup_slot, hole_slot = dup_slot + 1, hole_slot + 1  # middle index -> slot index
+    with torch.no_grad():  # choosing the return path is discrete: no gradient flows through priorities
+        norm = tok.norm(dim=-1)  # (B, K, N), shared by every cosine below
+        # eq:eligible_adjacent_pairs: middle pairs (s, s+1), 1 <= s <= N-3 here (0-indexed), both valid,
+        # followed by (latest, candidate) for eq:new_event_redundancy
+        dot = torch.cat([torch.linalg.vecdot(tok[:, :, 1:-2], tok[:, :, 2:-1]),
+                         torch.linalg.vecdot(tok[:, :, -1:], candidates[:, :, None])], dim=-1)  # (B, K, N-2)
+        norms = torch.cat([norm[..., 1:-2] * norm[..., 2:-1], norm[..., -1:] * candidates.norm(dim=-1)[..., None]],
+                          dim=-1)  # (B, K, N-2)
+        dt = torch.cat([time[..., 1:-2] - time[..., 2:-1], time[..., -1:] - t_new], dim=-1)  # (B, K, N-2)
+        rho = _priority(dot / norms.clamp_min(EPS), dt, tau)  # (B, K, N-2) eq:merge_priority
+        rho_new = rho[..., -1]  # (B, K) eq:new_event_redundancy
+        rho = rho[..., :-1].masked_fill(~(valid[..., 1:-2] & valid[..., 2:-1]), float("-inf"))  # (B, K, N-3)
+        pair = rho.argmax(dim=-1, keepdim=True)  # (B, K, 1) eq:selected_merge_pair, p* = pair + 1; earliest on ties
+        rho_star = rho.gather(-1, pair)  # (B, K, 1)
 
-    # eq:eligible_adjacent_pairs: (s, s+1) with both in the middle and both valid; pair s is slots (1+s, 2+s)
-    m_p, m_q = tok[:, :, 1:-2], tok[:, :, 2:-1]  # (B, K, N-3, D)
-    rho_pairs = merge_priority(m_p, m_q, time[..., 1:-2], time[..., 2:-1], tau)  # (B, K, N-3) eq:merge_priority
-    rho_pairs = rho_pairs.masked_fill(~(valid[..., 1:-2] & valid[..., 2:-1]), float("-inf"))
-    p_star = rho_pairs.argmax(dim=-1)  # (B, K) eq:selected_merge_pair; argmax returns the first on ties
-    rho_star = rho_pairs.gather(-1, p_star[..., None]).squeeze(-1)  # (B, K)
-    p_star = p_star + 1  # slot index of p*, q* = p* + 1
-    rho_new = merge_priority(tok[:, :, -1], candidates, time[..., -1], t_new, tau)  # (B, K) eq:new_event_redundancy
+        duplicate = valid & (time == time[..., :1])  # (B, K, N) initialisation duplicates, t_r = t_1
+        middle_dup, middle_hole = duplicate[..., 1:-1], ~valid[..., 1:-1]  # (B, K, N-2)
+        tests = torch.stack([  # (B, K, 6) the tests of Algorithm 1, in its order (= the Branch order)
+            ~valid[..., 0],  # uninitialised
+            duplicate[..., -1],  # t_N = t_1
+            middle_dup.any(-1),
+            middle_hole.any(-1),
+            rho_new >= rho_star[..., 0],  # eq:adaptive_write_threshold
+            torch.ones_like(rho_new, dtype=torch.bool),  # otherwise: merge
+        ], dim=-1)
+        branch = _first_true(tests)  # (B, K) the first return path whose test passes
+        param = torch.cat([pair, _first_true(middle_dup)[..., None], _first_true(middle_hole)[..., None]], dim=-1)
+        param = param.gather(-1, _PARAM_OF_BRANCH.to(device)[branch][..., None])[..., 0]  # (B, K)
+        src = _return_paths(N, device)[branch, param]  # (B, K, N)
 
-    branch = torch.full((B, K), int(Branch.MERGE), dtype=torch.long, device=device)  # lowest precedence first
-    branch = torch.where(rho_new >= rho_star, int(Branch.DISCARD), branch)  # eq:adaptive_write_threshold
-    branch = torch.where(has_hole, int(Branch.FILL_INVALID), branch)
-    branch = torch.where(has_dup, int(Branch.EVICT_DUPLICATE), branch)
-    branch = torch.where(latest_duplicate, int(Branch.REPLACE_LATEST), branch)
-    branch = torch.where(~initialized, int(Branch.INIT), branch)
-    merging = branch == Branch.MERGE
+    # eq:mass_merge of (p*, q*), computed for every bank and used by the merging ones
+    pq = torch.cat([pair + 1, pair + 2], dim=-1)  # (B, K, 2) slots p*, q*
+    bank = _bank_rows(B, K, device)  # (B, K, 1)
+    m = tok.reshape(B * K * N, D).index_select(0, (bank * N + pq).flatten()).view(B, K, 2, D)  # (B, K, 2, D)
+    a = mass.gather(-1, pq)  # (B, K, 2) alpha_p, alpha_q; masses carry no gradient
+    mass_pq = a.sum(-1, keepdim=True)  # (B, K, 1) alpha_pq
+    w = a / mass_pq.clamp_min(EPS)  # (B, K, 2) clamp: banks with holes are computed, never used
+    m_pq = w[..., None, :] @ m  # (B, K, 1, D)
+    t_pq = (w * time.gather(-1, pq)).sum(-1, keepdim=True)  # (B, K, 1), between t_p and t_q: stays chronological
 
-    # eq:mass_merge, written into slot q* so that deleting slot p* below compacts the pair into one slot
-    pair = F.one_hot(p_star, N) + F.one_hot(p_star + 1, N)  # (B, K, N)
-    w = pair * mass  # (B, K, N) alpha_p, alpha_q at p*, q*, 0 elsewhere; masses carry no gradient
-    mass_pq = w.sum(-1)  # (B, K) alpha_pq = alpha_p + alpha_q
-    w = w / mass_pq.clamp_min(EPS)[..., None]  # clamp: holey banks never merge but are computed too
-    m_pq = torch.einsum("bkn,bknd->bkd", w, tok)  # (B, K, D) mass-weighted token
-    t_pq = (w * time).sum(-1)  # (B, K) mass-weighted timestamp, between t_p and t_q
-    at_q = merging[..., None] & F.one_hot(p_star + 1, N).bool()  # (B, K, N)
-    tok = torch.where(at_q[..., None], m_pq[:, :, None], tok)
-    time = torch.where(at_q, t_pq[..., None], time)
-    mass = torch.where(at_q, mass_pq[..., None], mass)
-
-    # every branch is a gather from [slot 0 .. slot N-1, new event] (index N is the candidate)
-    ones = torch.ones(B, K, 1, dtype=dtype, device=device)
-    tok = torch.cat([tok, candidates[:, :, None]], dim=2)  # (B, K, N+1, D)
-    time = torch.cat([time, t_new[..., None]], dim=2)  # (B, K, N+1)
-    mass = torch.cat([mass, ones], dim=2)  # (B, K, N+1)
-    valid = torch.cat([valid, ones.bool()], dim=2)  # (B, K, N+1)
-
-    n = torch.arange(N, device=device)  # (N,)
-    head = n[:-1].expand(B, K, N - 1)  # (B, K, N-1) sources of slots 0..N-2; slot N-1 gets the new event
-    gone = torch.where(merging, p_star, dup_slot)[..., None]  # (B, K, 1) slot removed by evict / merge
-    shifted = head + (head >= gone)  # delete `gone`, compact, e_N lands in N-2
-    filled = torch.where(head == hole_slot[..., None], N - 1, head)  # e_N moves into the first hole
-    src = torch.where((branch == Branch.EVICT_DUPLICATE)[..., None] | merging[..., None], shifted, head)
-    src = torch.where((branch == Branch.FILL_INVALID)[..., None], filled, src)
-    src = torch.cat([src, torch.full_like(src[..., :1], N)], dim=-1)  # (B, K, N) write e_new at slot N-1
-    src = torch.where((branch == Branch.DISCARD)[..., None], n, src)  # keep e_N and everything else
-    src = torch.where((branch == Branch.INIT)[..., None], N, src)  # fill every slot; slot 0 is the anchor
-
-    new = MemoryState(tok.gather(2, src[..., None].expand(B, K, N, D)), time.gather(2, src),
-                      mass.gather(2, src), valid.gather(2, src))
+    # each bank's return path is one gather from its pool [slot 0, ..., slot N-1, e_new, e_pq]
+    pool = torch.cat([tok, candidates[:, :, None], m_pq], dim=2)  # (B, K, N+2, D)
+    rows = (bank * (N + 2) + src).flatten()  # (B*K*N,) rows of pool.view(B*K*(N+2), D)
+    true = torch.ones_like(valid[..., :2])  # (B, K, 2)
+    new = MemoryState(
+        pool.view(B * K * (N + 2), D).index_select(0, rows).view(B, K, N, D),  # (B, K, N, D)
+        torch.cat([time, t_new, t_pq], dim=2).gather(-1, src),
+        torch.cat([mass, torch.ones_like(t_new), mass_pq], dim=2).gather(-1, src),
+        torch.cat([valid, true], dim=2).gather(-1, src),
+    )
     return (new, branch) if return_branch else new
 
 
