@@ -72,7 +72,8 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
         frames = fit_frames(stores)
         model = ImageAutoencoder(enc_cfg)
         log(f"fitting encoder on {len(frames)} frames x {frames.shape[1]} cameras ({fit_steps} steps)")
-        fitted = fit(model, frames, fit_steps)
+        fitted = fit(model, frames, fit_steps, log=lambda step, loss: log(f"fit step {step}/{fit_steps}: mse {loss:.4f}"),
+                     log_every=max(1, fit_steps // 10))
         save_encoder(model, enc_path, {"fitted_on": [str(s.path) for s in stores], "preset": preset,
                                        "psnr": fitted.get("psnr")})
         log(f"saved encoder {enc_path} ({model.encoder_id})")

@@ -107,6 +107,9 @@ def run_episode(env: MemoryTaskEnv, seed: int, driver: Driver, bag_path: str | P
                     writer.write_string("/task/event", stamp_ns(when, cfg.control_freq), what)
             if stop_on_success and env.outcome().success:
                 break
+        finish = getattr(driver, "finish", None)
+        if finish is not None:
+            finish(writer, stamp_ns(t, cfg.control_freq))
         out = env.outcome()
         info = {"task": env.name, "seed": int(seed), "instruction": env.instruction, "tmc": env.tmc,
                 "success": bool(out.success), "stages_done": out.stages_done, "n_stages": out.n_stages,

@@ -1,0 +1,135 @@
+"""Closed-loop evaluation of checkpoints on held-out seeds (`dimwam replay`, DESIGN.md §6, issue 6).
+
+Rollouts run in the crash-isolated workers of collection (pipeline/workers.py), with the env configuration the
+checkpoint was trained on (same cameras, frame stride and controller as collection). Each finished rollout is
+appended to OUT/rollouts.jsonl at once, so an interrupted evaluation resumes where it stopped; the tables are
+rebuilt from that file at the end.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pipeline.errors import DimwamError
+from pipeline.seeds import is_eval_seed
+from pipeline.workers import run_jobs
+
+ROLLOUTS = "rollouts.jsonl"
+
+
+@dataclass(frozen=True)
+class ReplayJob:
+    ckpt: str
+    model_name: str
+    task: str
+    seed: int
+    bag_path: str | None
+    steps_video: int | None
+    steps_action: int | None
+    skip_video: bool
+
+
+def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
+    """Fail fast on a checkpoint that cannot be evaluated on `tasks`; returns its config."""
+    from pipeline.training import read_checkpoint_config
+
+    cfg = read_checkpoint_config(ckpt)
+    trained = cfg["run"]["tasks"]
+    other = [t for t in tasks if t not in trained]
+    if other and not allow_other_task:
+        raise DimwamError(f"{ckpt} was trained on {trained}, not {other}; pass --allow-other-task to evaluate anyway")
+    enc = encoder or (Path(cfg["run"]["encoder_path"]) if cfg["run"].get("encoder_path") else None)
+    if enc is None or not (Path(enc) / "weights.safetensors").exists():
+        raise DimwamError(f"the encoder of {ckpt} ({enc}) is missing; pass --encoder PATH to the encoder it was "
+                          "trained with")
+    return cfg
+
+
+def check_seeds(cfg: dict, seeds: list[int]) -> None:
+    """Refuse any evaluation seed that is a training seed (by range, and against the training datasets)."""
+    bad = [s for s in seeds if not is_eval_seed(s)]
+    if bad:
+        raise DimwamError(f"seeds {bad[:5]} lie in the demonstration range; evaluation seeds start at 1,000,000")
+    from pipeline.store import EpisodeStore
+
+    for d in cfg["run"]["datasets"]:
+        if Path(d).exists():
+            used = set(EpisodeStore.open(d).seeds().tolist()) & set(seeds)
+            if used:
+                raise DimwamError(f"seeds {sorted(used)[:5]} were used for training in {d}; pick other --seed")
+
+
+def replay_one(job: ReplayJob, cache: dict):
+    """Worker handler: one closed-loop rollout of a checkpoint."""
+    from pipeline.artifacts import load_encoder
+    from pipeline.episode import run_episode
+    from pipeline.policy import PolicyDriver
+    from pipeline.tasks import make_task
+    from pipeline.tasks.base import EnvConfig
+    from pipeline.training import load_model
+
+    if cache.get("ckpt") != job.ckpt:
+        model, preset, run, _ = load_model(Path(job.ckpt))
+        cache.update(ckpt=job.ckpt, model=model, run=run, encoder=load_encoder(Path(run.encoder_path)), envs={})
+    run = cache["run"]
+    if job.task not in cache["envs"]:
+        cache["envs"] = {job.task: make_task(job.task, EnvConfig.from_dict(run.env_config))}
+    env = cache["envs"][job.task]
+    torch_threads()
+    driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
+                          job.skip_video, seed=job.seed)
+    rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, stop_on_success=True,
+                      bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
+    info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
+                compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
+                decisions=len(driver.compute_s), actions_per_decision=driver.J)
+    return info
+
+
+def torch_threads():
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker process
+
+
+def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
+             steps_video=None, steps_action=None, skip_video=False, write_bags=True,
+             on_rollout: Callable[[dict], None] | None = None) -> list[dict]:
+    """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes."""
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / ROLLOUTS
+    done = [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
+    have = {(o["model"], o["task"], o["seed"]) for o in done}
+    jobs = []
+    for ckpt, name in zip(ckpts, names):
+        for task in tasks:
+            for seed in seeds:
+                if (name, task, seed) in have:
+                    continue
+                bag = out / "bags" / name / f"{task}_{seed:07d}" if write_bags else None
+                if bag is not None:
+                    bag.parent.mkdir(parents=True, exist_ok=True)
+                    for stale in (bag, bag.with_name(bag.name + ".partial")):
+                        if stale.exists():
+                            shutil.rmtree(stale)
+                jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
+                                                           str(bag) if bag else None, steps_video, steps_action, skip_video)))
+    with open(log, "a") as f:
+        for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
+            f.write(json.dumps(info) + "\n")
+            f.flush()
+            done.append(info)
+            if on_rollout is not None:
+                on_rollout(info)
+    return done
+
+
+def outcome_rows(outcomes: list[dict]) -> list[dict]:
+    """Raw rollouts in the shape `pipeline.results.summarize` reads."""
+    return [{"model": o["model"], "task": o["task"], "tmc": o["tmc"], "seed": o["seed"], "success": o["success"],
+             "stages_done": o["stages_done"], "n_stages": o["n_stages"], "choice": o.get("choice"),
+             "value": o.get("value"), "n_choices": o.get("n_choices", 0), "n_steps": o["n_steps"],
+             "bag": o.get("bag")} for o in outcomes]

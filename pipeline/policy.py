@@ -1,0 +1,92 @@
+"""A trained checkpoint as a closed-loop `Driver` for `run_episode` (DESIGN.md §6, issue 6).
+
+Every J control steps (J = the model's actions per segment: frame_stride × the task's input-frame stride) the
+driver encodes the newest real camera frames, writes them to the model's KV cache and memory together with the J
+actions executed since the previous observation (`StreamingPolicy.observe`), then denoises the imagined next
+frame and the next J actions (`predict`) and executes those actions one per step. Memory is written only from
+real observations; the imagined frame is only ever a cache entry for the current decision (dimwam/wam.py).
+
+What the model thought goes into the rollout's bag beside the demonstration topics:
+  /prediction/<camera>/image/compressed  the imagined next frame, decoded by the encoder
+  /prediction/action                     the predicted action chunk (J, 8)
+  /memory/bank_<k>/time|mass|valid       per-bank slot timestamps, masses, validity (N,)
+  /memory/tokens                         event tokens (K, N, D), every TOKENS_EVERY decisions and at the end
+  /progress                              the progress head's distribution over B bins
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pipeline.bag import BagWriter
+from pipeline.episode import stamp_ns
+
+TOKENS_EVERY = 8  # decisions between /memory/tokens messages: tokens are K·N·D floats, the bag stays small
+
+
+class PolicyDriver:
+    def __init__(self, model, encoder, instruction: str, steps_video=None, steps_action=None, skip_video=False,
+                 seed: int = 0, log_predictions: bool = True):
+        self.model, self.encoder, self.instruction = model, encoder, instruction
+        self.steps_video, self.steps_action, self.skip_video = steps_video, steps_action, skip_video
+        self.J = model.cfg.backbone.actions_per_segment
+        self.seed, self.log_predictions = seed, log_predictions
+        self.compute_s: list[float] = []  # policy time per decision (bench/replay.py)
+
+    def start(self, env):
+        self.env = env
+        self.cams = list(env.config.cameras)
+        self.stream = self.model.stream(self.instruction, batch=1)
+        self.gen = torch.Generator().manual_seed(self.seed)
+        self.queue: list[np.ndarray] = []
+        self.executed: list[np.ndarray] = []
+        self.decisions = 0
+        self.last_extras = None
+        if env.config.frame_stride * 1 > self.J or self.J % env.config.frame_stride:
+            raise ValueError(f"the model's {self.J} actions per segment are not a multiple of the env's frame stride")
+
+    def act(self, t, proprio, frames, bag: BagWriter | None):
+        import time
+
+        if t % self.J == 0:
+            t0 = time.perf_counter()
+            obs = np.stack([frames[c] for c in self.cams])[None]  # (1, V, H, W, 3)
+            z = self.encoder.encode(torch.from_numpy(obs))  # (1, V, C, h, w)
+            done = torch.from_numpy(np.stack(self.executed)[None]).float() if self.executed else None
+            self.stream.observe(z, done)
+            latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video, self.gen)
+            self.compute_s.append(time.perf_counter() - t0)
+            self.queue = list(actions[0].cpu().numpy().astype(np.float64))
+            self.executed = []
+            self.last_extras = extras
+            if bag is not None and self.log_predictions:
+                self._log(bag, stamp_ns(t, self.env.config.control_freq), latents, actions[0], extras)
+            self.decisions += 1
+        a = self.queue.pop(0)
+        self.executed.append(a.astype(np.float32))
+        return a
+
+    def _log(self, bag, ts, latents, actions, extras):
+        from pipeline.tasks.base import ACTION_LABELS
+
+        if latents is not None:
+            imgs = self.encoder.decode(latents)[0].cpu().numpy()  # (V, H, W, 3) uint8
+            for cam, img in zip(self.cams, imgs):
+                bag.write_image(cam, ts, img, prefix="/prediction")
+        bag.write_array("/prediction/action", ts, actions.cpu().numpy(), ACTION_LABELS)
+        mem = extras.get("memory")
+        if mem is not None:
+            for k in range(mem.time.shape[1]):
+                bag.write_array(f"/memory/bank_{k}/time", ts, mem.time[0, k].cpu().numpy())
+                bag.write_array(f"/memory/bank_{k}/mass", ts, mem.mass[0, k].cpu().numpy())
+                bag.write_array(f"/memory/bank_{k}/valid", ts, mem.valid[0, k].cpu().numpy().astype(np.float64))
+            if self.decisions % TOKENS_EVERY == 0:
+                bag.write_array("/memory/tokens", ts, mem.tokens[0].cpu().numpy())
+        if extras.get("progress") is not None:
+            bag.write_array("/progress", ts, extras["progress"][0].cpu().numpy())
+
+    def finish(self, bag, ts):
+        """The final memory tokens, so analysis always has the end state."""
+        mem = self.last_extras.get("memory") if self.last_extras else None
+        if bag is not None and mem is not None:
+            bag.write_array("/memory/tokens", ts, mem.tokens[0].cpu().numpy())

@@ -1,0 +1,61 @@
+"""`dimwam replay`: closed-loop evaluation of checkpoints on held-out seeds (issue 6)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from tqdm import tqdm
+
+
+def replay(
+    ckpts: List[Path] = typer.Argument(..., help="Checkpoint dirs; several give a side-by-side comparison."),
+    task: List[str] = typer.Option(..., "--task", "-t", help="Task name; repeat it, or `all`."),
+    episodes: int = typer.Option(..., "--episodes", "-n", help="Rollouts per task and checkpoint."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output dir: OUT/bags/<model>/, OUT/results.{md,csv,json}."),
+    seed: int = typer.Option(0, "--seed", help="Offset of the evaluation seeds (they start at 1,000,000)."),
+    workers: int = typer.Option(2, "--workers", "-w", help="Parallel rollout processes (0: in this process)."),
+    steps_video: Optional[int] = typer.Option(None, "--steps-video", help="Euler steps for the imagined frame."),
+    steps_action: Optional[int] = typer.Option(None, "--steps-action", help="Euler steps for the action chunk."),
+    skip_video: bool = typer.Option(False, "--skip-video", help="Do not denoise the video at test time (Fast-WAM)."),
+    allow_other_task: bool = typer.Option(False, "--allow-other-task", help="Evaluate on tasks the checkpoint was not trained on."),
+    encoder: Optional[Path] = typer.Option(None, "--encoder", help="Encoder dir, if it moved since training."),
+    no_bags: bool = typer.Option(False, "--no-bags", help="Do not write rollout bags (faster)."),
+):
+    """Run each checkpoint's policy closed-loop from held-out seeds and tabulate SR, SSR and choice accuracy.
+
+    Reads: checkpoints (and their encoder). Writes: one rosbag2 per rollout under OUT/bags/<model>/ with the
+    demonstration topics plus /prediction/*, /memory/*, /progress; OUT/rollouts.jsonl (raw outcomes, resumable);
+    OUT/results.md, results.csv, results.json (tables shaped like the paper's Tables II-IV).
+    """
+    from pipeline.evaluate import check_checkpoint, check_seeds, evaluate, outcome_rows
+    from pipeline.results import write_results
+    from pipeline.seeds import eval_seeds, rank_world
+    from pipeline.tasks import resolve_tasks
+
+    tasks = resolve_tasks(task)
+    rank, world = rank_world()
+    seeds = eval_seeds(episodes, seed, rank, world)
+    if world > 1:
+        out = out / f"rank{rank}"
+    names = [c.resolve().name for c in ckpts]
+    if len(set(names)) != len(names):
+        raise typer.BadParameter("checkpoint directory names must differ: they name the models in the tables")
+    for c in ckpts:
+        check_seeds(check_checkpoint(c, tasks, allow_other_task, encoder), seeds)
+    bar = tqdm(total=len(ckpts) * len(tasks) * len(seeds), desc="replay", unit="rollout", dynamic_ncols=True)
+    wins: dict[str, list] = {}
+
+    def tick(info):
+        wins.setdefault(info["model"], []).append(info["success"])
+        bar.set_postfix({m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
+        bar.update()
+
+    try:
+        outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
+                            write_bags=not no_bags, on_rollout=tick)
+    finally:
+        bar.close()
+    keep = [o for o in outcomes if o["model"] in names and o["task"] in tasks and o["seed"] in set(seeds)]
+    write_results(out, outcome_rows(keep))
+    typer.echo((out / "results.md").read_text())
