@@ -1,0 +1,152 @@
+"""swap_blocks (M(1)), after RMBench: a red and a blue block stand on two of three identical pads in a row; the
+robot swaps them through the free pad (red to the free pad, blue to red's pad, red to blue's pad) and then
+presses the button once.
+
+What must be remembered: the original layout, and with it how many moves are done. Every scene on the way is a
+legal start layout with one free pad, and the free pad visits all three pads (f, then red's pad, then blue's
+pad, then f again). After the third move the robot has just carried red from one pad to the free one, which is
+exactly what the first move of the episode that *started* from the layout reached after move 2 looks like. So
+at the decision (press the button, or go on moving) the local window is consistent with two start layouts —
+"three moves done, press" and "one move done, continue" — and only the remembered original layout tells them
+apart (chance 1/2 without memory). The value is the start layout; the choice is the start layout the robot acted
+on, read off the layout at its first press with the two blocks exchanged back.
+
+Evidence interval: from the start until the arm arrives over red for the last move. The original layout is in
+view until move 1; after that, the motions of moves 1 and 2 (blue moving, the arm coming back from the pad blue
+was put on) still tell which moves are done, until the arm is over red again.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.tasks import expert as ex
+from pipeline.tasks.base import MemoryTaskEnv, Outcome, min_gap_steps
+
+PADS = ((0.06, -0.15), (0.06, 0.0), (0.06, 0.15))
+BUTTON = (-0.15, 0.0)
+JITTER = 0.01  # m, block position noise on its pad (modest, as RMBench)
+HALF = 0.02  # block half-size (m)
+RED, BLUE = (0.85, 0.15, 0.1, 1), (0.15, 0.3, 0.85, 1)
+# start layouts: (red's pad, blue's pad); the free pad is the remaining one
+LAYOUTS = tuple((r, b) for r in range(len(PADS)) for b in range(len(PADS)) if r != b)
+
+
+def block_yaw(quat_xyzw) -> float:
+    """Yaw of a cube about z, folded onto its 90° symmetry: the grasp yaw in [-pi/4, pi/4)."""
+    x, y, z, w = quat_xyzw
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+
+class SwapBlocks(MemoryTaskEnv):
+    name = "swap_blocks"
+    instruction = "Swap the red and blue blocks using the free pad, then press the button."
+    tmc = "M(1)"
+    horizon_steps = 800
+    stage_names = ("move_1", "move_2", "move_3", "press_button")
+    memory_variable = "start_layout"
+    # The start layout has 6 values, but at the decision the scene leaves only two of them possible (one move
+    # done or three): the chance of a memoryless policy is 1/2.
+    n_choices = 2
+
+    def build_scene(self):
+        for i, xy in enumerate(PADS):
+            self.add_fixture(f"pad{i}", xy, (0.04, 0.04, 0.002), (0.45, 0.5, 0.6, 1))
+        self.add_fixture("button", BUTTON, (0.025, 0.025, 0.012), (0.8, 0.1, 0.1, 1))
+        self.add_block("red", HALF, RED)
+        self.add_block("blue", HALF, BLUE)
+
+    def sample_variant(self, rng):
+        layout = int(rng.integers(len(LAYOUTS)))
+        return {"layout": layout, "red_pad": LAYOUTS[layout][0], "blue_pad": LAYOUTS[layout][1],
+                "free_pad": 3 - sum(LAYOUTS[layout]), "jitter": rng.uniform(-JITTER, JITTER, 4).tolist(),
+                "yaw": rng.uniform(-0.2, 0.2, 2).tolist()}
+
+    def place_variant(self):
+        v = self.variant
+        self.set_block_pose("red", np.array(PADS[v["red_pad"]]) + v["jitter"][:2], v["yaw"][0])
+        self.set_block_pose("blue", np.array(PADS[v["blue_pad"]]) + v["jitter"][2:], v["yaw"][1])
+        self.stage_steps = []
+        self.stacked = False
+        self.press_layout = None  # the layout when the button was first pressed
+        self.last_move_over = None  # the step the arm arrived over red for the last move (evidence end)
+
+    def pad_of(self, block) -> int | None:
+        for i in range(len(PADS)):
+            if self.block_on(block, f"pad{i}"):
+                return i
+        return None
+
+    def layout(self) -> tuple[int | None, int | None]:
+        return self.pad_of("red"), self.pad_of("blue")
+
+    def resting_on_other(self) -> bool:
+        """Whether a block that is not held sits on the other one (carrying one over the other is fine)."""
+        for a, b in (("red", "blue"), ("blue", "red")):
+            pa, pb = self.body_pos(a), self.body_pos(b)
+            if (np.linalg.norm(pa[:2] - pb[:2]) < 1.5 * HALF and pa[2] > pb[2] + HALF
+                    and not self.block_grasped(a)):
+                return True
+        return False
+
+    def update_stage(self):
+        v = self.variant
+        self.stacked = self.stacked or self.resting_on_other()
+        red, blue = self.layout()
+        presses = self.presses("button")
+        if presses and self.press_layout is None:
+            self.press_layout = (red, blue)
+        if self.stage == 0 and red == v["free_pad"] and blue == v["blue_pad"]:
+            self._advance()
+        elif self.stage == 1 and red == v["free_pad"] and blue == v["red_pad"]:
+            self._advance()
+        elif self.stage == 2:
+            if self.last_move_over is None and np.linalg.norm(self.eef_pos()[:2] - self.body_pos("red")[:2]) < 0.02:
+                self.last_move_over = self.step_count
+            if red == v["blue_pad"] and blue == v["red_pad"]:
+                self._advance()
+        elif self.stage == 3 and any(t >= self.stage_steps[2] for t in presses):
+            self._advance()
+
+    def _advance(self):
+        self.stage += 1
+        self.stage_steps.append(self.step_count)
+
+    def outcome(self):
+        v = self.variant
+        swapped = self.layout() == (v["blue_pad"], v["red_pad"])
+        success = self.stage == 4 and len(self.presses()) == 1 and not self.stacked and swapped
+        choice = None
+        if self.press_layout is not None and None not in self.press_layout and self.press_layout[0] != self.press_layout[1]:
+            red, blue = self.press_layout
+            choice = LAYOUTS.index((blue, red))  # the start layout whose swap the robot declared done
+        return Outcome(success=success, stages_done=self.stage, n_stages=4, choice=choice,
+                       extra={"stacked": self.stacked, "presses": len(self.presses())})
+
+    def memory_info(self):
+        if self.last_move_over is not None:
+            ev_end = self.last_move_over
+        else:
+            ev_end = self.stage_steps[1] if len(self.stage_steps) > 1 else None
+        decision = next((t for t, e in self.events if e == "decision"), None)
+        return {"memory_variable": self.memory_variable, "value": self.variant["layout"],
+                "chance": 1.0 / self.n_choices, "evidence": [0, ev_end], "decision_step": decision}
+
+    def _move(self, c, block, pad):
+        yield from ex.pick(c, self.body_pos(block)[:2], HALF, block_yaw(self.body_quat_xyzw(block)))
+        yield from ex.place(c, PADS[pad], HALF, surface=0.004)
+
+    def expert(self):
+        v = self.variant
+        c = ex.Cursor(self)
+        yield from self._move(c, "red", v["free_pad"])
+        yield from self._move(c, "blue", v["red_pad"])
+        yield from self._move(c, "red", v["blue_pad"])
+        # The decision (press, or move on) must come after the evidence has left the local window (DESIGN.md
+        # §3): hover above the last pad until it has.
+        yield from ex.hold(c, max(0, min_gap_steps() - (self.step_count - self.last_move_over)))
+        self.events.append((self.step_count, "decision"))
+        top, _ = self.button_zone("button")
+        yield from ex.press(c, top)
+        yield from ex.gripper(c, ex.GRIPPER_OPEN)
+        yield from ex.home(c, self)
