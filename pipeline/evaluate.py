@@ -30,6 +30,7 @@ class ReplayJob:
     steps_video: int | None
     steps_action: int | None
     skip_video: bool
+    max_steps: int | None = None  # cap on control steps; None: the task's horizon
 
 
 def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
@@ -81,7 +82,7 @@ def replay_one(job: ReplayJob, cache: dict):
     torch_threads()
     driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
                           job.skip_video, seed=job.seed)
-    rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, stop_on_success=True,
+    rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
                 compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
@@ -97,8 +98,11 @@ def torch_threads():
 
 def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
              steps_video=None, steps_action=None, skip_video=False, write_bags=True,
-             on_rollout: Callable[[dict], None] | None = None) -> list[dict]:
-    """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes."""
+             on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None) -> list[dict]:
+    """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
+    `max_steps` caps each rollout (default: the task's horizon)."""
+    if max_steps is not None and max_steps < 1:
+        raise DimwamError(f"--max-steps must be >= 1, got {max_steps}")
     out.mkdir(parents=True, exist_ok=True)
     log = out / ROLLOUTS
     done = [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
@@ -116,7 +120,8 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                         if stale.exists():
                             shutil.rmtree(stale)
                 jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
-                                                           str(bag) if bag else None, steps_video, steps_action, skip_video)))
+                                                           str(bag) if bag else None, steps_video, steps_action, skip_video,
+                                                           max_steps)))
     with open(log, "a") as f:
         for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
             f.write(json.dumps(info) + "\n")

@@ -21,6 +21,8 @@ def replay(
     allow_other_task: bool = typer.Option(False, "--allow-other-task", help="Evaluate on tasks the checkpoint was not trained on."),
     encoder: Optional[Path] = typer.Option(None, "--encoder", help="Encoder dir, if it moved since training."),
     no_bags: bool = typer.Option(False, "--no-bags", help="Do not write rollout bags (faster)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Cap each rollout at this many control steps "
+                                            "(default: the task's horizon)."),
 ):
     """Run each checkpoint's policy closed-loop from held-out seeds and tabulate SR, SSR and choice accuracy.
 
@@ -53,7 +55,7 @@ def replay(
 
     try:
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
-                            write_bags=not no_bags, on_rollout=tick)
+                            write_bags=not no_bags, on_rollout=tick, max_steps=max_steps)
     finally:
         bar.close()
     keep = [o for o in outcomes if o["model"] in names and o["task"] in tasks and o["seed"] in set(seeds)]
