@@ -1,0 +1,121 @@
+"""The evaluation metrics and tables (pipeline/results.py): Wilson intervals against hand-computed values, and
+`summarize` / `success_table` / `write_results` on constructed outcomes, with no simulation."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+
+from pipeline.results import detail_table, success_table, summarize, wilson, write_results
+
+Z2 = 1.96 ** 2
+
+
+# --- Wilson score interval --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("k, n, lo, hi", [  # z = 1.96, computed by hand from the score formula
+    (5, 10, 0.23659, 0.76341),  # p = 1/2: symmetric about 1/2
+    (8, 10, 0.49016, 0.94332),
+    (1, 4, 0.04559, 0.69936),
+    (0, 2, 0.0, Z2 / (2 + Z2)),  # k = 0: the lower bound is 0 and the upper z^2 / (n + z^2)
+    (2, 2, 2 / (2 + Z2), 1.0),  # k = n: mirrored
+])
+def test_wilson_matches_hand_computed_values(k, n, lo, hi):
+    got = wilson(k, n)
+    assert got == pytest.approx((lo, hi), abs=1e-5)
+
+
+def test_wilson_is_mirror_symmetric_and_contains_the_estimate():
+    for n in (1, 3, 7, 20):
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            lo2, hi2 = wilson(n - k, n)
+            assert (lo, hi) == pytest.approx((1 - hi2, 1 - lo2), abs=1e-12)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0
+
+
+def test_wilson_narrows_with_n_and_is_undefined_for_no_rollouts():
+    widths = [wilson(n // 2, n)[1] - wilson(n // 2, n)[0] for n in (4, 16, 64, 256)]
+    assert widths == sorted(widths, reverse=True)
+    assert all(math.isnan(x) for x in wilson(0, 0))
+
+
+# --- summarize and tables ---------------------------------------------------------------------------------
+
+def _o(model, task, tmc, success, stages_done, n_stages=3, choice=None, value=None, n_choices=0):
+    return {"model": model, "task": task, "tmc": tmc, "success": success, "stages_done": stages_done,
+            "n_stages": n_stages, "choice": choice, "value": value, "n_choices": n_choices}
+
+
+@pytest.fixture
+def outcomes():
+    """Model A: pbb 1/4 (M(1)), rab 2/2 (M(1)), press 1/2 (M(n)); model B: pbb 3/4 only."""
+    return [
+        _o("A", "put_back_block", "M(1)", True, 3, choice=1, value=1, n_choices=4),
+        _o("A", "put_back_block", "M(1)", False, 2, choice=2, value=0, n_choices=4),
+        _o("A", "put_back_block", "M(1)", False, 1, choice=None, value=3, n_choices=4),  # never chose: wrong
+        _o("A", "put_back_block", "M(1)", False, 0, choice=3, value=3, n_choices=4),  # right choice, failed later
+        _o("A", "rearrange_blocks", "M(1)", True, 2, n_stages=2, choice=0, value=0, n_choices=2),
+        _o("A", "rearrange_blocks", "M(1)", True, 2, n_stages=2, choice=1, value=1, n_choices=2),
+        _o("A", "press_button", "M(n)", True, 3),
+        _o("A", "press_button", "M(n)", False, 1),
+        *[_o("B", "put_back_block", "M(1)", s, 3 if s else 0, choice=v if s else None, value=v, n_choices=4)
+          for s, v in ((True, 0), (True, 1), (True, 2), (False, 3))],
+    ]
+
+
+def test_summarize_counts_rates_and_choice_accuracy(outcomes):
+    rows = {(r["model"], r["task"]): r for r in summarize(outcomes)}
+    assert set(rows) == {("A", "put_back_block"), ("A", "rearrange_blocks"), ("A", "press_button"), ("B", "put_back_block")}
+    a = rows[("A", "put_back_block")]
+    assert (a["n"], a["sr"]) == (4, 0.25)
+    assert (a["sr_lo"], a["sr_hi"]) == pytest.approx(wilson(1, 4))
+    assert a["ssr"] == pytest.approx((3 + 2 + 1 + 0) / (3 * 4))
+    assert a["choice_acc"] == pytest.approx(2 / 4) and a["chance"] == pytest.approx(1 / 4)
+    assert rows[("A", "rearrange_blocks")]["chance"] == pytest.approx(1 / 2)
+    assert "choice_acc" not in rows[("A", "press_button")]  # no discrete memory variable: no choice columns
+    b = rows[("B", "put_back_block")]
+    assert (b["n"], b["sr"], b["choice_acc"]) == (4, 0.75, 0.75)
+
+
+def _line(table: str, label: str) -> list[str]:
+    line = next(ln for ln in table.splitlines() if ln.startswith(f"| {label} "))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_success_table_averages_tasks_not_rollouts(outcomes):
+    """The M(1) average is the mean of per-task SRs (25% and 100% -> 62.5), not the pooled 3/6 = 50%."""
+    table = success_table(summarize(outcomes))
+    assert _line(table, "Task")[2:] == ["A", "B"]
+    assert _line(table, "put_back_block")[2].startswith("25.0 [") and "(n=4)" in _line(table, "put_back_block")[2]
+    assert _line(table, "rearrange_blocks")[3] == "—"  # B was not evaluated there
+    assert _line(table, "M(1) average")[2:] == ["62.5", "75.0"]
+    assert _line(table, "M(n) average")[2:] == ["50.0", "—"]
+    assert _line(table, "Overall average")[2:] == [f"{100 * (0.25 + 1 + 0.5) / 3:.1f}", "75.0"]
+
+
+def test_success_table_without_mn_tasks_has_no_mn_line(outcomes):
+    table = success_table(summarize([o for o in outcomes if o["tmc"] == "M(1)"]))
+    assert "M(n) average" not in table and "M(1) average" in table
+
+
+def test_detail_table_shows_choice_against_chance(outcomes):
+    table = detail_table(summarize(outcomes))
+    cells = _line(table, "A | put_back_block")
+    assert cells[2:] == ["4", cells[3], "50.0", "50.0", "25.0"] and cells[3].startswith("25.0 [")
+    assert _line(table, "A | press_button")[5:] == ["—", "—"]
+
+
+def test_write_results_writes_consistent_md_csv_json(outcomes, tmp_path):
+    rows = write_results(tmp_path / "out", outcomes)
+    out = tmp_path / "out"
+    data = json.loads((out / "results.json").read_text())
+    assert data["rollouts"] == outcomes and data["rows"] == rows
+    with open(out / "results.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [(r["model"], r["task"], int(r["n"]), float(r["sr"])) for r in table] == \
+        [(r["model"], r["task"], r["n"], r["sr"]) for r in rows]
+    md = (out / "results.md").read_text()
+    assert "at most 4 rollouts per cell" in md and "| M(1) average | — | 62.5 | 75.0 |" in md
