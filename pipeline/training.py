@@ -153,7 +153,7 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
     start, metrics = 0, []
     if resume and (out / "weights.safetensors").exists():
         cfg = read_checkpoint_config(out)
-        if cfg["preset"] != config_to_dict(preset) or cfg["run"]["encoder_id"] != run.encoder_id \
+        if cfg["preset"] != json.loads(json.dumps(config_to_dict(preset))) or cfg["run"]["encoder_id"] != run.encoder_id \
                 or sorted(cfg["run"]["datasets"]) != sorted(run.datasets):
             raise DimwamError(f"--resume: {out} was trained with another preset, encoder or datasets; "
                               "resume with the same options or train into a new --out")
