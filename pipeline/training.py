@@ -147,6 +147,7 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
     rank, world, dev = _dist()
     tc = preset.train
     total_steps = steps if steps is not None else tc.steps
+    torch.manual_seed(tc.seed)  # the same initial weights on every rank and in every rerun
     model = WorldActionModel(preset.model)
     model.set_action_stats(*action_bounds(episodes))
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)

@@ -1,0 +1,153 @@
+"""`dimwam encode` and `dimwam train` end to end on the debug preset: checkpoints, exact resume, DDP, bad inputs."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tests.conftest import ROOT, assert_user_error, run_cli
+
+
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory):
+    """Two put_back_block demonstrations at 32 px, encoded with the debug preset's autoencoder."""
+    out = tmp_path_factory.mktemp("enc") / "d"
+    p = run_cli("collect", "--task", "put_back_block", "-n", 2, "--out", out, "--workers", 0, "--image-size", 32)
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = run_cli("encode", out, "--preset", "debug")
+    assert p.returncode == 0, p.stderr[-2000:]
+    return out
+
+
+def _prepare(encoded, memory=None):
+    from pipeline.train_run import prepare
+
+    return prepare([encoded], "debug", memory, True)
+
+
+def test_encode_writes_latents_and_is_a_noop_on_rerun(encoded):
+    from pipeline.store import EpisodeStore
+
+    s = EpisodeStore.open(encoded / "dataset.zarr")
+    assert s.has("latent") and s.attrs["encoder_id"]
+    lat = s.read("latent")
+    assert lat.shape[0] == s.n_frames and lat.shape[1] == 2  # (F, V, C, h, w), two cameras
+    assert (encoded / "encoder" / "weights.safetensors").exists()
+    before = (encoded / "dataset.zarr" / "zarr.json").read_text()
+    p = run_cli("encode", encoded, "--preset", "debug")
+    assert p.returncode == 0 and "nothing to do" in p.stdout + p.stderr
+    assert (encoded / "dataset.zarr" / "zarr.json").read_text() == before
+
+
+def test_train_baseline_and_dimwam_write_checkpoints(encoded, tmp_path):
+    for memory in ("none", None):
+        ck = tmp_path / f"ck_{memory}"
+        p = run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 3,
+                    *(["--memory", memory] if memory else []))
+        assert p.returncode == 0, p.stderr[-2000:]
+        for f in ("weights.safetensors", "config.json", "state.pt", "metrics.jsonl", "loss.png"):
+            assert (ck / f).exists(), f
+        cfg = json.loads((ck / "config.json").read_text())
+        rows = [json.loads(x) for x in (ck / "metrics.jsonl").read_text().splitlines()]
+        assert [r["step"] for r in rows] == [1, 2, 3]
+        assert all(r["loss_total"] > 0 and r["segments_per_s"] > 0 for r in rows)
+        if memory == "none":  # the LingBot-VA baseline: same code, no memory, no auxiliary terms
+            assert cfg["preset"]["model"]["memory"] is None and "loss_div" not in rows[0]
+        else:
+            assert cfg["preset"]["model"]["memory"] is not None and "loss_prog" in rows[0]
+
+
+def test_resume_continues_exactly(encoded, tmp_path):
+    """2×N steps with a resume in the middle give the same weights as 2N steps straight (issue 5)."""
+    from pipeline.training import train
+
+    preset, episodes, run = _prepare(encoded)
+    train(tmp_path / "straight", preset, episodes, run, steps=4, checkpoint_every=100)
+    train(tmp_path / "resumed", preset, episodes, run, steps=2, checkpoint_every=100)
+    train(tmp_path / "resumed", preset, episodes, run, steps=4, resume=True, checkpoint_every=100)
+    a = load_file(str(tmp_path / "straight" / "weights.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "weights.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # and the run really trained: weights moved from a fresh model's
+    c = load_file(str(tmp_path / "resumed" / "weights.safetensors"))
+    train(tmp_path / "short", preset, episodes, run, steps=1, checkpoint_every=100)
+    d = load_file(str(tmp_path / "short" / "weights.safetensors"))
+    assert any(not torch.equal(c[k], d[k]) for k in c)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(encoded, tmp_path, monkeypatch):
+    from dimwam.wam import WorldActionModel
+    from pipeline.errors import DimwamError
+    from pipeline.training import train
+
+    preset, episodes, run = _prepare(encoded)
+    out = tmp_path / "ck"
+    train(out, preset, episodes, run, steps=2, checkpoint_every=1)
+    good = load_file(str(out / "weights.safetensors"))
+    real = WorldActionModel.loss
+
+    def nan_loss(self, batch, generator=None):
+        total, terms = real(self, batch, generator)
+        return total * float("nan"), {**terms, "total": terms["total"] * float("nan")}
+
+    monkeypatch.setattr(WorldActionModel, "loss", nan_loss)
+    with pytest.raises(DimwamError, match="last good checkpoint \\(step 2\\)"):
+        train(out, preset, episodes, run, steps=4, resume=True, checkpoint_every=1)
+    kept = load_file(str(out / "weights.safetensors"))
+    assert all(torch.equal(good[k], kept[k]) for k in good)
+    assert json.loads((out / "config.json").read_text())["step"] == 2
+
+
+def test_train_bad_inputs(encoded, tmp_path):
+    raw = tmp_path / "raw"
+    shutil.copytree(encoded, raw)
+    shutil.rmtree(raw / "encoder")
+    from pipeline.store import EpisodeStore
+
+    # a dataset without latents: copy the bags-less store without the latent array
+    nolat = tmp_path / "nolat"
+    p = run_cli("collect", "--task", "put_back_block", "-n", 1, "--out", nolat, "--workers", 0, "--image-size", 32)
+    assert p.returncode == 0, p.stderr[-1000:]
+    assert_user_error(run_cli("train", nolat, "--out", tmp_path / "x", "--preset", "debug"), "dimwam encode")
+    assert_user_error(run_cli("train", encoded, "--out", tmp_path / "x", "--preset", "debgu"), "did you mean")
+    # datasets encoded with different encoders
+    p = run_cli("encode", nolat, "--preset", "debug")
+    assert p.returncode == 0, p.stderr[-1000:]
+    assert EpisodeStore.open(nolat / "dataset.zarr").attrs["encoder_id"] != EpisodeStore.open(encoded / "dataset.zarr").attrs["encoder_id"]
+    assert_user_error(run_cli("train", encoded, nolat, "--out", tmp_path / "x", "--preset", "debug"), "different encoders")
+    # --resume with another config
+    ck = tmp_path / "ck"
+    assert run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 1, "--memory", "none").returncode == 0
+    assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2, "--resume"), "--resume")
+    # an existing non-empty --out without --resume; the checkpoint stays intact
+    before = (ck / "weights.safetensors").read_bytes()
+    assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2), "--resume")
+    assert (ck / "weights.safetensors").read_bytes() == before
+    # latents of another preset's shape
+    assert_user_error(run_cli("train", encoded, "--out", tmp_path / "y", "--preset", "default"), "--preset default")
+
+
+def test_empty_dataset_is_refused(tmp_path):
+    from pipeline.store import EpisodeStore
+
+    EpisodeStore.create(tmp_path / "e" / "dataset.zarr", {"frame_stride": 4})
+    assert_user_error(run_cli("train", tmp_path / "e", "--out", tmp_path / "x", "--preset", "debug"), "no episodes")
+
+
+def test_ddp_two_cpu_processes(encoded, tmp_path):
+    """The same command under torchrun with 2 CPU processes (gloo) trains and writes one checkpoint."""
+    ck = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+                        "-m", "stages", "train", str(encoded), "--out", str(ck), "--preset", "debug", "--steps", 2],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rows = [json.loads(x) for x in (ck / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and (ck / "weights.safetensors").exists()
