@@ -31,6 +31,7 @@ class ReplayJob:
     steps_action: int | None
     skip_video: bool
     max_steps: int | None = None  # cap on control steps; None: the task's horizon
+    encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
 
 
 def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
@@ -47,6 +48,11 @@ def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encod
         raise DimwamError(f"the encoder of {ckpt} ({enc}) is missing; pass --encoder PATH to the encoder it was "
                           "trained with")
     return cfg
+
+
+def check_max_steps(max_steps: int | None) -> None:
+    if max_steps is not None and max_steps < 1:
+        raise DimwamError(f"--max-steps must be >= 1, got {max_steps}")
 
 
 def check_seeds(cfg: dict, seeds: list[int]) -> None:
@@ -74,7 +80,8 @@ def replay_one(job: ReplayJob, cache: dict):
 
     if cache.get("ckpt") != job.ckpt:
         model, preset, run, _ = load_model(Path(job.ckpt))
-        cache.update(ckpt=job.ckpt, model=model, run=run, encoder=load_encoder(Path(run.encoder_path)), envs={})
+        cache.update(ckpt=job.ckpt, model=model, run=run, encoder=load_encoder(Path(job.encoder or run.encoder_path)),
+                     envs={})
     run = cache["run"]
     if job.task not in cache["envs"]:
         cache["envs"] = {job.task: make_task(job.task, EnvConfig.from_dict(run.env_config))}
@@ -98,11 +105,11 @@ def torch_threads():
 
 def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
              steps_video=None, steps_action=None, skip_video=False, write_bags=True,
-             on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None) -> list[dict]:
+             on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
+             encoder: Path | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
-    `max_steps` caps each rollout (default: the task's horizon)."""
-    if max_steps is not None and max_steps < 1:
-        raise DimwamError(f"--max-steps must be >= 1, got {max_steps}")
+    `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own."""
+    check_max_steps(max_steps)
     out.mkdir(parents=True, exist_ok=True)
     log = out / ROLLOUTS
     done = [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
@@ -121,7 +128,7 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                             shutil.rmtree(stale)
                 jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
                                                            str(bag) if bag else None, steps_video, steps_action, skip_video,
-                                                           max_steps)))
+                                                           max_steps, str(Path(encoder).resolve()) if encoder else None)))
     with open(log, "a") as f:
         for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
             f.write(json.dumps(info) + "\n")

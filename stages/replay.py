@@ -30,7 +30,7 @@ def replay(
     demonstration topics plus /prediction/*, /memory/*, /progress; OUT/rollouts.jsonl (raw outcomes, resumable);
     OUT/results.md, results.csv, results.json (tables shaped like the paper's Tables II-IV).
     """
-    from pipeline.evaluate import check_checkpoint, check_seeds, evaluate, outcome_rows
+    from pipeline.evaluate import check_checkpoint, check_max_steps, check_seeds, evaluate, outcome_rows
     from pipeline.results import write_results
     from pipeline.seeds import eval_seeds, rank_world
     from pipeline.tasks import resolve_tasks
@@ -43,6 +43,7 @@ def replay(
     names = [c.resolve().name for c in ckpts]
     if len(set(names)) != len(names):
         raise typer.BadParameter("checkpoint directory names must differ: they name the models in the tables")
+    check_max_steps(max_steps)
     for c in ckpts:
         check_seeds(check_checkpoint(c, tasks, allow_other_task, encoder), seeds)
     bar = tqdm(total=len(ckpts) * len(tasks) * len(seeds), desc="replay", unit="rollout", dynamic_ncols=True)
@@ -55,7 +56,7 @@ def replay(
 
     try:
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
-                            write_bags=not no_bags, on_rollout=tick, max_steps=max_steps)
+                            write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder)
     finally:
         bar.close()
     keep = [o for o in outcomes if o["model"] in names and o["task"] in tasks and o["seed"] in set(seeds)]

@@ -1,0 +1,421 @@
+"""End-to-end tests of `dimwam replay` and `dimwam analyze` (issue 6), plus the Foxglove layout.
+
+One tiny pipeline is built once for the module by the real CLI: collect 1 put_back_block demonstration at
+32 px, encode and train on the `debug` preset for one step, with memory ("dimwam") and without ("lingbot", the
+`--memory none` baseline), then replay both on 2 held-out seeds for 40 control steps (10 decisions) in-process.
+Untrained policies fail, which is fine: these tests check what is written, not how well it works.
+
+- rollout bags: read back with `BagReader` and, independently, rosbags' `AnyReader`: the demonstration topics
+  plus /prediction/*, /memory/bank_<k>/*, /memory/tokens, /progress, with the shapes and counts the policy
+  promises (pipeline/policy.py); the memory-free baseline has predictions but no memory or progress topics;
+- tables: results.md/csv/json exist, n per cell equals the episodes, SR equals rollouts.jsonl;
+- resumability: a rollout missing from rollouts.jsonl is redone, the logged ones are not rerun;
+- the seed guard (range and training stores), and bad inputs (one-line `error:`, no traceback);
+- analyze: the figures, the note for the baseline, `--bag`, the PCA maths, one-line errors;
+- foxglove/dimwam_layout.json: every panel is placed and every message path resolves in a real bag.
+"""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.analysis import choose_rollouts, read_trace, rollout_bags, token_pca
+from pipeline.analysis import analyze as run_analysis
+from pipeline.bag import BagReader, decode_array, decode_image, find_bags
+from pipeline.errors import DimwamError
+from pipeline.evaluate import check_checkpoint, check_seeds, outcome_rows
+from pipeline.policy import TOKENS_EVERY
+from pipeline.seeds import EVAL_SEED_BASE
+from pipeline.store import EpisodeStore
+
+from conftest import ROOT
+
+TASK = "put_back_block"
+EPISODES, MAX_STEPS = 2, 40
+SEEDS = [EVAL_SEED_BASE + i for i in range(EPISODES)]
+MEM, BASE = "dimwam", "lingbot"  # checkpoint dir names = model names in the tables
+DEMO_TOPICS = ("/camera/head/image/compressed", "/camera/front/image/compressed", "/joint_states", "/tf",
+               "/action", "/task/stage", "/task/stage_index", "/episode/info")
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, cli):
+    root = tmp_path_factory.mktemp("replay")
+    data, out = root / "data", root / "eval"
+    steps = [
+        ("collect", "--task", TASK, "-n", 1, "--out", data, "--workers", 0, "--image-size", 32),
+        ("encode", data, "--preset", "debug"),
+        ("train", data, "--out", root / MEM, "--preset", "debug", "--steps", 1),
+        ("train", data, "--out", root / BASE, "--preset", "debug", "--steps", 1, "--memory", "none"),
+        ("replay", root / MEM, root / BASE, "--task", TASK, "-n", EPISODES, "--out", out, "--workers", 0,
+         "--max-steps", MAX_STEPS),
+    ]
+    for args in steps:
+        proc = cli(*args)
+        assert proc.returncode == 0, f"dimwam {args[0]} failed:\n{proc.stderr[-3000:]}"
+    cfg = json.loads((root / MEM / "config.json").read_text())
+    return SimpleNamespace(root=root, data=data, out=out, mem=root / MEM, base=root / BASE, stdout=proc.stdout,
+                           memory=cfg["preset"]["model"]["memory"], J=cfg["preset"]["model"]["backbone"]["actions_per_segment"])
+
+
+def _bag(run, model, seed=SEEDS[0]) -> Path:
+    return run.out / "bags" / model / f"{TASK}_{seed:07d}"
+
+
+def _arrays(bag, topic):
+    return [decode_array(m)[0] for _, _, m in BagReader(bag).messages([topic])]
+
+
+def _rollouts(out):
+    return [json.loads(line) for line in (out / "rollouts.jsonl").read_text().splitlines() if line]
+
+
+def _copy_ckpt(run, name) -> Path:
+    dst = run.root / "copies" / name
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(run.mem, dst)
+    return dst
+
+
+def _edit_config(ckpt, fn):
+    cfg = json.loads((ckpt / "config.json").read_text())
+    fn(cfg)
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+
+
+# --- rollout bags ----------------------------------------------------------------------------------------
+
+def test_one_complete_bag_per_model_and_seed(run):
+    for model in (MEM, BASE):
+        bags = find_bags(run.out / "bags" / model)
+        assert [b.name for b in bags] == [f"{TASK}_{s:07d}" for s in SEEDS]
+        for b, seed in zip(bags, SEEDS):
+            meta = BagReader(b).metadata
+            assert (meta["model"], meta["task"], meta["seed"], meta["n_steps"]) == (model, TASK, seed, MAX_STEPS)
+            assert Path(meta["checkpoint"]) == (run.root / model).resolve()
+    assert not list((run.out / "bags").rglob("*.partial"))
+
+
+def test_memory_bag_has_predictions_memory_and_progress(run):
+    bag = _bag(run, MEM)
+    r = BagReader(bag)
+    K, N, D = run.memory["banks"], run.memory["slots"], run.memory["dim"]
+    T = -(-MAX_STEPS // run.J)  # decisions: one every J control steps
+    memory_topics = {f"/memory/bank_{k}/{kind}" for k in range(K) for kind in ("time", "mass", "valid")}
+    predicted = {"/prediction/head/image/compressed", "/prediction/front/image/compressed", "/prediction/action",
+                 "/progress"}
+    assert set(DEMO_TOPICS) | memory_topics | predicted | {"/memory/tokens"} <= set(r.topics)
+    assert not any(t.startswith("/memory/bank_") and t not in memory_topics for t in r.topics)
+    for t in memory_topics | predicted:
+        assert r.topics[t].count == T, t
+    assert r.topics["/joint_states"].count == MAX_STEPS
+    assert r.topics["/camera/head/image/compressed"].count == -(-MAX_STEPS // 4)  # frame_stride 4
+    # tokens every TOKENS_EVERY decisions, and once more at the end (PolicyDriver.finish)
+    assert r.topics["/memory/tokens"].count == -(-T // TOKENS_EVERY) + 1
+    assert all(tok.shape == (K, N, D) for tok in _arrays(bag, "/memory/tokens"))
+    actions = [decode_array(m) for _, _, m in r.messages(["/prediction/action"])]
+    assert all(a.shape == (run.J, 8) and len(labels) == 8 for a, labels in actions)
+    imgs = [decode_image(m) for _, _, m in r.messages(["/prediction/head/image/compressed"])]
+    assert all(i.shape == (32, 32, 3) and i.dtype == np.uint8 for i in imgs)
+    prog = np.stack(_arrays(bag, "/progress"))  # (T, B) probabilities
+    assert prog.shape == (T, run.memory["progress_bins"]) and np.allclose(prog.sum(1), 1) and (prog >= 0).all()
+    time = np.stack(_arrays(bag, "/memory/bank_0/time"))  # (T, N)
+    valid = np.stack(_arrays(bag, "/memory/bank_0/valid"))
+    mass = np.stack(_arrays(bag, "/memory/bank_0/mass"))
+    assert set(np.unique(valid)) <= {0.0, 1.0} and valid[-1].all()  # the first write fills every slot
+    d = np.arange(T)[:, None]
+    assert (time[valid > 0] <= np.broadcast_to(d, time.shape)[valid > 0]).all()  # no event from the future
+    assert (mass[valid > 0] >= 1).all() and (mass[valid == 0] == 0).all()
+
+
+def test_bags_are_readable_by_plain_rosbags(run):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([_bag(run, MEM)]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/prediction/front/image/compressed"]
+        assert conns and conns[0].msgtype == "sensor_msgs/msg/CompressedImage"
+        msgs = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(connections=conns)]
+    assert msgs and all(m.format == "jpeg" and m.header.frame_id == "front" for m in msgs)
+
+
+def test_baseline_bag_has_predictions_but_no_memory(run):
+    topics = set(BagReader(_bag(run, BASE)).topics)
+    assert {"/prediction/head/image/compressed", "/prediction/action"} <= topics
+    assert not any(t.startswith("/memory") or t == "/progress" for t in topics)
+
+
+# --- tables ----------------------------------------------------------------------------------------------
+
+def test_tables_have_n_per_cell_and_agree_with_rollouts(run):
+    rollouts = _rollouts(run.out)
+    assert sorted((o["model"], o["seed"]) for o in rollouts) == sorted((m, s) for m in (MEM, BASE) for s in SEEDS)
+    assert all(o["n_steps"] == MAX_STEPS and o["decisions"] == MAX_STEPS // run.J for o in rollouts)
+    assert all(o["actions_per_decision"] == run.J and o["compute_s_per_decision"] > 0 for o in rollouts)
+    data = json.loads((run.out / "results.json").read_text())
+    assert sorted(data["rollouts"], key=str) == sorted(outcome_rows(rollouts), key=str)
+    for row in data["rows"]:
+        mine = [o for o in rollouts if o["model"] == row["model"] and o["task"] == row["task"]]
+        assert row["n"] == EPISODES == len(mine)
+        assert row["sr"] == sum(o["success"] for o in mine) / len(mine)
+    csv_lines = (run.out / "results.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("model,task,tmc,n,sr") and len(csv_lines) == 3
+    md = (run.out / "results.md").read_text()
+    assert f"| {TASK} | M(1) |" in md and md.count(f"(n={EPISODES})") == 2 and f"| {MEM} | {BASE} |" in md
+    assert md.strip() in run.stdout  # replay prints the tables
+
+
+def test_rerun_redoes_only_the_rollout_that_was_not_logged(run, cli, tmp_path):
+    """As if replay had been killed after the last rollout's bag but before its line in rollouts.jsonl: the
+    rerun redoes that rollout alone, rewriting its bag; the logged ones are neither rerun nor touched."""
+    out = tmp_path / "eval"
+    shutil.copytree(run.out, out)
+    lines = (out / "rollouts.jsonl").read_text().splitlines()
+    lost = json.loads(lines[-1])
+    (out / "rollouts.jsonl").write_text("\n".join(lines[:-1]) + "\n")
+    stamps = {b: b.stat().st_mtime_ns for b in (out / "bags").rglob("*.mcap")}
+    proc = cli("replay", run.mem, run.base, "--task", TASK, "-n", EPISODES, "--out", out, "--workers", 0,
+               "--max-steps", MAX_STEPS)
+    assert proc.returncode == 0, proc.stderr
+    after = (out / "rollouts.jsonl").read_text().splitlines()
+    assert after[:-1] == lines[:-1] and len(after) == len(lines)
+    redo = json.loads(after[-1])
+    assert (redo["model"], redo["seed"], redo["n_steps"]) == (lost["model"], lost["seed"], MAX_STEPS)
+    changed = {b for b, t in stamps.items() if b.stat().st_mtime_ns != t}
+    assert changed == {out / "bags" / lost["model"] / lost["bag"] / f"{lost['bag']}.mcap"}
+    assert len(json.loads((out / "results.json").read_text())["rollouts"]) == len(lines)
+
+
+# --- seeds and bad inputs --------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def store_with_eval_seed(tmp_path_factory):
+    """A training store that (wrongly) holds evaluation seed 1,000,000."""
+    path = tmp_path_factory.mktemp("seeds") / "dataset.zarr"
+    store = EpisodeStore.create(path, {"frame_stride": 4})
+    store.append_episode({"action": np.zeros((8, 8), np.float32)}, {}, {"seed": EVAL_SEED_BASE, "success": True})
+    return path
+
+
+def test_check_seeds_refuses_training_seeds(store_with_eval_seed, tmp_path):
+    cfg = {"run": {"datasets": [str(store_with_eval_seed), str(tmp_path / "moved_away.zarr")]}}
+    with pytest.raises(DimwamError, match=r"seeds \[1000000\] were used for training"):
+        check_seeds(cfg, [EVAL_SEED_BASE + 1, EVAL_SEED_BASE])
+    check_seeds(cfg, [EVAL_SEED_BASE + 1])  # a store that moved away is skipped, not an error
+    with pytest.raises(DimwamError, match="demonstration range"):
+        check_seeds(cfg, [EVAL_SEED_BASE - 1])
+
+
+def test_replay_refuses_a_seed_from_the_training_store(run, cli, user_error, store_with_eval_seed, tmp_path):
+    ckpt = _copy_ckpt(run, "seeded")
+    _edit_config(ckpt, lambda c: c["run"].update(datasets=[str(store_with_eval_seed)]))
+    user_error(cli("replay", ckpt, "--task", TASK, "-n", 1, "--out", tmp_path / "o"), "were used for training")
+    assert not (tmp_path / "o").exists()
+
+
+def _replay(cli, ckpt, out, *extra, task=TASK, n=1):
+    return cli("replay", ckpt, "--task", task, "-n", n, "--out", out, "--workers", 0, *extra)
+
+
+def test_checkpoint_dir_without_weights(run, cli, user_error, tmp_path):
+    empty = tmp_path / "ckpt"
+    empty.mkdir()
+    user_error(_replay(cli, empty, tmp_path / "o"), "is not a checkpoint", "dimwam train")
+    assert not (tmp_path / "o").exists()
+    ckpt = _copy_ckpt(run, "noweights")  # config.json alone is not enough either
+    (ckpt / "weights.safetensors").unlink()
+    with pytest.raises(DimwamError, match="is not a checkpoint"):
+        check_checkpoint(ckpt, [TASK], False, None)
+
+
+def test_checkpoint_from_a_newer_dimwam(run, cli, user_error, tmp_path):
+    ckpt = _copy_ckpt(run, "newer")
+    _edit_config(ckpt, lambda c: c.update(schema_version=c["schema_version"] + 1))
+    user_error(_replay(cli, ckpt, tmp_path / "o"), "newer dimwam", "upgrade")
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (("--episodes", "0"), "--episodes must be a positive number"),
+    (("--max-steps", "0"), "--max-steps must be >= 1"),
+    (("--seed", "-1"), "must be >= 0"),
+])
+def test_bad_numbers(run, cli, user_error, tmp_path, extra, needle):
+    proc = cli("replay", run.mem, "--task", TASK, "--out", tmp_path / "o", *(("-n", 1) if "--episodes" not in extra else ()),
+               *extra)
+    user_error(proc, needle)
+
+
+def test_other_task_is_refused_unless_allowed_and_a_moved_encoder_is_named(run, cli, user_error, tmp_path):
+    user_error(_replay(cli, run.mem, tmp_path / "o", task="press_button"), "not ['press_button']", "--allow-other-task")
+    ckpt = _copy_ckpt(run, "moved_encoder")
+    _edit_config(ckpt, lambda c: c["run"].update(encoder_path=str(tmp_path / "gone")))
+    user_error(_replay(cli, ckpt, tmp_path / "o"), "encoder", "is missing", "--encoder")
+    assert not (tmp_path / "o").exists()
+    # both allowed: another task, with the encoder passed explicitly
+    proc = _replay(cli, ckpt, tmp_path / "o", "--allow-other-task", "--encoder", run.data / "encoder",
+                   "--max-steps", 8, "--no-bags", task="press_button")
+    assert proc.returncode == 0, proc.stderr
+    (o,) = _rollouts(tmp_path / "o")
+    assert (o["task"], o["n_steps"], o["bag"]) == ("press_button", 8, None)
+
+
+# --- analyze ---------------------------------------------------------------------------------------------
+
+def _png(path: Path) -> tuple:
+    import matplotlib.image as mpimg
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    return mpimg.imread(path).shape
+
+
+def test_analyze_writes_the_three_figures_and_notes_the_baseline(run, cli, tmp_path):
+    out = tmp_path / "eval"
+    shutil.copytree(run.out, out)
+    proc = cli("analyze", out)
+    assert proc.returncode == 0, proc.stderr
+    figs = out / "figures"
+    stem = f"{MEM}_{TASK}_{SEEDS[0]}"  # no success: the first seed
+    want = [figs / "success.png", figs / f"events_{stem}.png", figs / f"pca_{stem}.png"]
+    assert proc.stdout.split() == [str(p) for p in want]
+    assert sorted(figs.iterdir()) == sorted(want)  # nothing for the baseline, no temp files
+    assert all(len(_png(p)) == 3 for p in want)
+    assert re.search(rf"note: model {BASE}: .*no /memory topics", proc.stderr)
+    assert "Traceback" not in proc.stderr
+
+
+def test_analyze_bag_option_picks_the_rollout(run, tmp_path):
+    out = tmp_path / "eval"
+    shutil.copytree(run.out, out)
+    written, notes = run_analysis(out, [_bag(SimpleNamespace(out=out), MEM, SEEDS[1]), _bag(SimpleNamespace(out=out), BASE)])
+    assert [p.name for p in written] == ["success.png", f"events_{MEM}_{TASK}_{SEEDS[1]}.png",
+                                         f"pca_{MEM}_{TASK}_{SEEDS[1]}.png"]
+    assert len(notes) == 1 and BASE in notes[0]
+
+
+def test_chosen_rollouts_prefer_success_then_the_lowest_seed(run, monkeypatch):
+    bags = rollout_bags(run.out)
+    assert len(bags) == 2 * EPISODES
+    assert choose_rollouts(bags) == [_bag(run, MEM), _bag(run, BASE)]  # all failed: lowest seed per model
+    fake = {  # (model, task, seed) -> success, read through a stand-in for the bag reader
+        Path(f"/b/{m}/{t}_{s}"): {"model": m, "task": t, "seed": s, "success": ok}
+        for m, t, s, ok in [("a", "x", 3, False), ("a", "x", 1, False), ("a", "x", 7, True), ("a", "x", 5, True),
+                            ("a", "y", 9, False), ("b", "x", 2, True)]}
+    monkeypatch.setattr("pipeline.analysis.BagReader", lambda p: SimpleNamespace(metadata=fake[Path(p)]))
+    assert choose_rollouts(list(fake)) == [Path("/b/a/x_5"), Path("/b/a/y_9"), Path("/b/b/x_2")]
+
+
+def test_read_trace_matches_the_bag(run):
+    trace = read_trace(_bag(run, MEM))
+    K, N = run.memory["banks"], run.memory["slots"]
+    T = MAX_STEPS // run.J
+    assert trace.time.shape == trace.mass.shape == trace.valid.shape == (T, K, N)
+    assert trace.steps.tolist() == list(range(0, MAX_STEPS, run.J)) and trace.J == run.J
+    assert np.array_equal(trace.tokens, _arrays(_bag(run, MEM), "/memory/tokens")[-1])
+    assert np.array_equal(trace.mass[:, 1], np.stack(_arrays(_bag(run, MEM), "/memory/bank_1/mass")))
+    assert trace.stages and trace.stages[-1][1] == "end:failure"
+    assert read_trace(_bag(run, BASE)) is None
+
+
+def test_token_pca_recovers_the_principal_axes():
+    rng = np.random.default_rng(0)
+    K, N, D = 3, 5, 16
+    axes = np.linalg.qr(rng.normal(size=(D, 2)))[0].T  # (2, D) orthonormal
+    scores = rng.normal(size=(K, N, 2)) * np.array([5.0, 1.0])
+    tokens = scores @ axes + 0.01 * rng.normal(size=(K, N, D)) + 3.0  # (K, N, D), offset: PCA must centre
+    valid = np.ones((K, N), bool)
+    valid[1, 2] = False
+    coords, bank, ratio = token_pca(tokens, valid)
+    assert coords.shape == (K * N - 1, 2) and bank.tolist() == [0] * N + [1] * (N - 1) + [2] * N
+    assert ratio[0] > ratio[1] > 0.9 * (1 - ratio[0]) and ratio.sum() <= 1
+    x = tokens[valid] - tokens[valid].mean(0)
+    eig = np.linalg.eigvalsh(np.cov(x.T, bias=True))[::-1]
+    assert coords.var(0) == pytest.approx(eig[:2], rel=1e-6)  # the projections carry the top eigenvalues
+    assert abs(np.corrcoef(coords[:, 0], scores[valid][:, 0])[0, 1]) > 0.99
+    flat = np.repeat(tokens[:1, :1], 4, axis=1)  # (1, 4, D) identical tokens: zero variance, no NaN
+    assert np.all(token_pca(flat, np.ones((1, 4), bool))[0] == 0)
+    one = np.zeros((K, N), bool)
+    one[0, 0] = True
+    with pytest.raises(ValueError, match="at least 2"):
+        token_pca(tokens, one)
+
+
+def test_analyze_errors(run, cli, user_error, tmp_path):
+    user_error(cli("analyze", run.data), "is not a replay dir", "dimwam replay")
+    with pytest.raises(DimwamError, match="does not exist"):
+        run_analysis(tmp_path / "nothing")
+    out = tmp_path / "no_bags"
+    out.mkdir()
+    shutil.copy(run.out / "results.json", out)
+    with pytest.raises(DimwamError, match="no rollout bags .*--no-bags"):
+        run_analysis(out)
+    with pytest.raises(DimwamError, match="not a rosbag2 directory"):
+        run_analysis(run.out, [run.data])
+
+
+# --- the Foxglove layout ---------------------------------------------------------------------------------
+
+LAYOUT = ROOT / "foxglove" / "dimwam_layout.json"
+_STEP = re.compile(r"\.([A-Za-z_]\w*)|\[(\d+|:)\]")
+
+
+def _placed(node) -> list[str]:
+    return [node] if isinstance(node, str) else _placed(node["first"]) + _placed(node["second"])
+
+
+def _paths(panel_id: str, cfg: dict) -> list[str]:
+    kind = panel_id.split("!")[0]
+    if kind == "Image":
+        return [cfg["imageMode"]["imageTopic"]]
+    if kind in ("Plot", "StateTransitions"):
+        return [p["value"] for p in cfg["paths"]]
+    if kind == "RawMessages":
+        return [cfg["topicPath"]]
+    raise AssertionError(f"a panel type the test does not know: {panel_id}")
+
+
+def _resolve(msg, fields: str):
+    """Follow `.field`, `[i]` and `[:]` of a Foxglove message path on a deserialised message."""
+    values = [msg]
+    for name, index in _STEP.findall(fields):
+        if name:
+            values = [getattr(v, name) for v in values]
+        elif index == ":":
+            values = [x for v in values for x in v]
+        else:
+            values = [v[int(index)] for v in values]
+    return values
+
+
+def test_foxglove_layout_is_complete_and_every_path_resolves(run):
+    layout = json.loads(LAYOUT.read_text())
+    assert {"configById", "layout", "globalVariables", "userNodes", "playbackConfig"} <= set(layout)
+    placed = _placed(layout["layout"])
+    assert sorted(placed) == sorted(layout["configById"]) and len(set(placed)) == len(placed)
+    bags = [_bag(run, MEM), *find_bags(run.data / "bags")]  # a rollout and a demonstration
+    first: dict[str, object] = {}
+    for b in bags:
+        r = BagReader(b)
+        for topic, _, msg in r.messages([t for t in r.topics if t not in first]):
+            first.setdefault(topic, msg)
+    kinds = {"Image": set()}
+    for pid, cfg in layout["configById"].items():
+        assert cfg.get("foxglovePanelTitle"), pid
+        for path in _paths(pid, cfg):
+            topic, fields = re.match(r"^(/[^.\[]+)(.*)$", path).groups()
+            assert topic in first, f"{pid}: {topic} is in no rollout or demonstration bag"
+            values = _resolve(first[topic], fields)
+            assert values, f"{pid}: {path} resolves to nothing"
+            if pid.startswith(("Plot", "StateTransitions")):
+                assert fields and all(isinstance(v, (int, float, str, np.number)) for v in values), path
+            if pid.startswith("Image"):
+                assert first[topic].__msgtype__ == "sensor_msgs/msg/CompressedImage"
+                kinds["Image"].add(topic)
+    assert kinds["Image"] == {f"/{p}/{c}/image/compressed" for p in ("camera", "prediction") for c in ("head", "front")}
+    plotted = {p["value"] for cfg in layout["configById"].values() for p in cfg.get("paths", [])}
+    assert {f"/joint_states.position[{i}]" for i in range(7)} <= plotted and "/task/stage_index.data" in plotted
+    assert any(p.startswith("/memory/bank_0/") for p in plotted) and any(p.startswith("/progress") for p in plotted)
