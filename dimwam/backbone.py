@@ -11,7 +11,9 @@ clean tokens see clean blocks with id <= theirs; noisy tokens see clean blocks w
 tokens of their own block; nothing outside the local window of W segments. Memory tokens (DHEM readouts) enter
 attention as extra keys/values only: each block projects them with its own key/value weights, they are visible
 only to the noisy tokens of the segment they were read for (`memory_mask`), and they are never returned as
-cacheable keys/values.
+cacheable keys/values. In training, `partition` re-splits the dense mask into the only key sets it allows (clean
+queries: clean keys; noisy queries of segment s: clean keys, segment s's noisy tokens and memory), which gives the
+same attention at a fraction of the cost; tests check the two agree.
 
 Shape key: B batch, S segments, V cameras, C latent channels, h x w one camera's latent, p patch, Lv video tokens
 per frame = V (h/p)(w/p), J actions per segment, A action dim, L tokens, D width, H heads, E head dim,
@@ -52,10 +54,10 @@ class BackboneConfig:
     latent_channels: int = 8  # C of the frozen image autoencoder (encoder.py)
     latent_size: int = 8  # h = w of one camera's latent: 64 px / 8
     cameras: int = 2  # V: "head" and "front" (DESIGN.md §3)
-    patch: int = 2  # p: 2x2 latent patches, LingBot-VA's spatial patch size
+    patch: int = 4  # p: 4x4 latent patches, 4 tokens per camera at 64 px; LingBot-VA's 2x2 costs 2x per segment here
     action_dim: int = 8  # A: 7 absolute joint positions + gripper (DESIGN.md §3)
     actions_per_segment: int = 4  # J: 4 actions per latent frame, as LingBot-VA
-    window: int = 16  # W: segments of local context a token can see, its own included
+    window: int = 30  # W: segments of local context a token can see, its own included (paper: 30 frames)
     text_vocab: int = 1024  # hashed word vocabulary of the instruction embedding
     text_len: int = 32  # instruction tokens kept (BOS + words), longer instructions are truncated
     freq_dim: int = 64  # sinusoidal features of the timestep before its MLP
@@ -117,6 +119,50 @@ def memory_mask(q_segment, q_noisy, m_segment, m_valid):
     """
     own = q_noisy[:, None] & (q_segment[:, None] == m_segment[None, :])  # (Lq, M)
     return own[None] & m_valid[:, None, :]
+
+
+class Layout(NamedTuple):
+    """An exact re-partition of a dense training mask into two small attention problems (the CPU fast path).
+
+    By the rules of `block_mask`/`memory_mask`, clean queries only see clean keys, and the noisy queries of segment s
+    only see clean keys, the noisy tokens of segment s and the memory read for segment s. So attention runs as
+    clean (Lc queries x Lc keys) plus, per segment, noisy (n queries x Lc + n + M keys): the same result as the dense
+    mask at a fraction of its Lq x Lk cost. clean (Lc,) and noisy (S, n) index the token sequence;
+    mask_clean (B|1, Lc, Lc); mask_noisy (B|1, S, n, Lc + n + M) over keys [clean | own noisy | own memory].
+    """
+
+    clean: torch.Tensor
+    noisy: torch.Tensor
+    mask_clean: torch.Tensor
+    mask_noisy: torch.Tensor
+
+
+def partition(tokens: "Tokens", mask, mem_mask=None, segments: int | None = None) -> Layout:
+    """Layout from a dense mask (B|1, L, L) and memory mask (B, L, S M) or None; noisy tokens must be the same
+    number per segment (true of a training window). Raises if the dense mask sees across the partition."""
+    L = tokens.x.shape[1]
+    ar = torch.arange(L, device=mask.device)
+    clean = ar[~tokens.noisy]
+    idx = ar[tokens.noisy]
+    idx = idx[torch.argsort(tokens.segment[idx], stable=True)]
+    S = int(tokens.segment.max()) + 1 if segments is None else segments
+    noisy = idx.reshape(S, -1)  # (S, n) noisy tokens grouped by segment
+    n = noisy.shape[1]
+    rows = mask[:, noisy.flatten()]  # (B|1, S n, L)
+    own = rows[:, :, noisy.flatten()].unflatten(1, (S, n)).unflatten(3, (S, n))  # (B|1, S, n, S, n)
+    own_diag = torch.diagonal(own, dim1=1, dim2=3).permute(0, 3, 1, 2)  # (B|1, S, n, n)
+    if own.sum() != own_diag.sum() or mask[:, clean][:, :, idx].any():
+        raise ValueError("the mask is not partitionable: noisy tokens see another segment's noisy tokens, or clean see noisy")
+    parts = [rows[:, :, clean].unflatten(1, (S, n)), own_diag]  # (B|1, S, n, Lc), (B|1, S, n, n)
+    if mem_mask is not None:
+        if mem_mask[:, clean].any():
+            raise ValueError("clean tokens must not see memory")
+        mm = mem_mask[:, noisy.flatten()].unflatten(1, (S, n)).unflatten(3, (S, -1))  # (B, S, n, S, M)
+        mm_diag = torch.diagonal(mm, dim1=1, dim2=3).permute(0, 3, 1, 2)  # (B, S, n, M)
+        if mm.sum() != mm_diag.sum():
+            raise ValueError("noisy tokens must see only the memory of their own segment")
+        parts = [p.expand(mm_diag.shape[0], -1, -1, -1) for p in parts] + [mm_diag]
+    return Layout(clean, noisy, mask[:, clean][:, :, clean], torch.cat(parts, dim=-1))
 
 
 # -----------------------------------------------------------------------------
@@ -207,7 +253,7 @@ class TimestepEmbedding(nn.Module):
         """sigma (...) in [0, 1] -> temb (..., D), mod (..., 6, D). The timestep is 1000 sigma."""
         temb = self.mlp(timestep_features(1000.0 * sigma, self.freq_dim))
         mod = self.to_mod(F.silu(temb))
-        return temb, mod.unflatten(-1, (6, -1))
+        return temb, mod.unflatten(-1, (6, -1))  # (..., D), (..., 6, D)
 
 
 class Rope(nn.Module):
@@ -261,14 +307,38 @@ class SelfAttention(nn.Module):
     def forward(self, x, cs, mask, prefix=None, memory=None):
         """x (B, L, D) -> out (B, L, D) and the (k, v) of x, each (B, H, L, E), for a KV cache.
 
-        mask (B|1, L, X) bool over keys [prefix | x | memory]; prefix and memory: (k, v) pairs or None.
+        mask (B|1, L, X) bool over keys [prefix | x | memory], prefix and memory (k, v) pairs or None; or mask a
+        `Layout`, with memory (k, v) grouped per segment, each (B, H, S, M, E), and no prefix.
         """
         q = apply_rope(self._heads(self.norm_q(self.to_q(x))), cs)  # (B, H, L, E)
         k, v = self.keys_values(x, cs)
+        if isinstance(mask, Layout):
+            return self._partitioned(q, k, v, mask, memory), (k, v)
         ks = [t[0] for t in (prefix, (k, v), memory) if t is not None]
         vs = [t[1] for t in (prefix, (k, v), memory) if t is not None]
         out = F.scaled_dot_product_attention(q, torch.cat(ks, 2), torch.cat(vs, 2), attn_mask=mask[:, None])
         return self.to_out(out.transpose(1, 2).flatten(2)), (k, v)  # (B, L, D)
+
+    def _partitioned(self, q, k, v, lay: Layout, memory):
+        """Attention of `Layout`: clean queries over clean keys; per segment, noisy queries over [clean | own | memory]."""
+        B, H, L, E = q.shape
+        S, n = lay.noisy.shape
+        kc, vc = k[:, :, lay.clean], v[:, :, lay.clean]  # (B, H, Lc, E)
+        out_c = F.scaled_dot_product_attention(q[:, :, lay.clean], kc, vc, attn_mask=lay.mask_clean[:, None])
+        group = lambda t: t[:, :, lay.noisy].permute(0, 2, 1, 3, 4)  # noqa: E731 (B, H, L, E) -> (B, S, H, n, E)
+        qn = group(q).reshape(B * S, H, n, E)  # (B S, H, n, E)
+        keys = [kc[:, None].expand(B, S, H, -1, E), group(k)]
+        vals = [vc[:, None].expand(B, S, H, -1, E), group(v)]
+        if memory is not None:
+            keys.append(memory[0].transpose(1, 2))  # (B, S, H, M, E)
+            vals.append(memory[1].transpose(1, 2))  # (B, S, H, M, E)
+        kn = torch.cat(keys, 3).reshape(B * S, H, -1, E)  # (B S, H, Lc + n + M, E)
+        vn = torch.cat(vals, 3).reshape(B * S, H, -1, E)  # (B S, H, Lc + n + M, E)
+        mask = lay.mask_noisy.expand(B, -1, -1, -1).reshape(B * S, 1, n, -1)  # (B S, 1, n, Lc + n + M)
+        out_n = F.scaled_dot_product_attention(qn, kn, vn, attn_mask=mask)  # (B S, H, n, E)
+        out_n = out_n.reshape(B, S, H, n, E).permute(0, 2, 1, 3, 4).reshape(B, H, S * n, E)  # (B, H, S n, E)
+        out = q.new_zeros(B, H, L, E).index_copy(2, lay.clean, out_c).index_copy(2, lay.noisy.flatten(), out_n)  # (B, H, L, E)
+        return self.to_out(out.transpose(1, 2).flatten(2))  # (B, L, D)
 
 
 class CrossAttention(nn.Module):
@@ -287,7 +357,7 @@ class CrossAttention(nn.Module):
         h = lambda t: t.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # noqa: E731 (B, L, D) -> (B, H, L, E)
         q, k, v = h(self.norm_q(self.to_q(x))), h(self.norm_k(self.to_k(text))), h(self.to_v(text))
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=text_mask[:, None, None, :])
-        return self.to_out(out.transpose(1, 2).flatten(2))
+        return self.to_out(out.transpose(1, 2).flatten(2))  # (B, L, D)
 
 
 class Block(nn.Module):
@@ -385,7 +455,7 @@ class Backbone(nn.Module):
         B, S = frame.shape
         f = frame[:, :, None].float().expand(B, S, P * Q)  # (B, S, Lv)
         pos = torch.stack([f, rows.expand(B, S, -1), cols.expand(B, S, -1)], dim=-1)  # (B, S, Lv, 3)
-        return pos.reshape(B, S * P * Q, 3)
+        return pos.reshape(B, S * P * Q, 3)  # (B, S Lv, 3)
 
     def _positions_action(self, frame):
         """frame (B, S) float, the segment's frame index k -> (B, S J, 3) at (k - 1 + (j+1)/(J+1), -1, -1)."""
@@ -429,14 +499,25 @@ class Backbone(nn.Module):
 
         tokens: L current tokens; mask (B|1, L, X) bool over keys [prefix | current | memory];
         text (B, T, D) encoded instruction, text_mask (B, T); prefix: per-block (k, v) of cached clean tokens,
-        each (B, H, Lc, E), or None; memory: (tokens (B, M, D), positions (B, M)) or None.
+        each (B, H, Lc, E), or None; memory: (tokens (B, M, D), positions (B, M)) or None. Or mask a `Layout`
+        (training fast path, `partition`), with memory grouped per segment: (tokens (B, S, M, D), positions (B, S, M)).
         Returns hidden (B, L, D) after the output adaLN norm, and per-block (k, v) of the current tokens.
         """
         cs = self.rope(tokens.pos)
-        mem_cs = self.memory_rope(memory[1]) if memory is not None else None
+        grouped = isinstance(mask, Layout)
+        if memory is not None:
+            mem_tokens, mem_pos = memory
+            S = mem_tokens.shape[1] if grouped else None
+            if grouped:  # (B, S, M, D) -> one flat sequence for the projections, regrouped below
+                mem_tokens, mem_pos = mem_tokens.flatten(1, 2), mem_pos.flatten(1, 2)  # (B, S M, D), (B, S M)
+            mem_cs = self.memory_rope(mem_pos)
         x, kvs = tokens.x, []
         for i, block in enumerate(self.blocks):
-            mem_kv = block.memory_kv(memory[0], mem_cs) if memory is not None else None
+            mem_kv = None
+            if memory is not None:
+                mem_kv = block.memory_kv(mem_tokens, mem_cs)  # each (B, H, M', E)
+                if grouped:
+                    mem_kv = tuple(t.unflatten(2, (S, -1)) for t in mem_kv)  # (B, H, S, M, E)
             x, kv = block(x, tokens.mod, cs, text, text_mask, mask,
                           prefix[i] if prefix is not None else None, mem_kv)
             kvs.append(kv)
@@ -448,10 +529,10 @@ class Backbone(nn.Module):
     def video_head(self, hidden):
         """hidden (B, S Lv, D) of video tokens -> velocity (B, S, V, C, h, w)."""
         B = hidden.shape[0]
-        out = self.video_out(hidden).reshape(B, -1, self.cfg.tokens_per_frame, self.video_out.out_features)
+        out = self.video_out(hidden).reshape(B, -1, self.cfg.tokens_per_frame, self.video_out.out_features)  # (B, S, Lv, C p p)
         return self.unpatchify(out)  # (B, S, V, C, h, w)
 
     def action_head(self, hidden):
         """hidden (B, S J, D) of action tokens -> velocity (B, S, J, A)."""
         B = hidden.shape[0]
-        return self.action_out(hidden).reshape(B, -1, self.cfg.actions_per_segment, self.cfg.action_dim)
+        return self.action_out(hidden).reshape(B, -1, self.cfg.actions_per_segment, self.cfg.action_dim)  # (B, S, J, A)

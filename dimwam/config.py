@@ -12,8 +12,12 @@ Variants are configurations of the same code (DESIGN.md §5): `lingbot-va` (no m
 (the paper's DiM-WAM) and `8x12-noprog` (no progress head). `get_preset("default/4x8")` or
 `get_preset("default", variant="4x8")`; a typo gets a "did you mean".
 
-Timings measured on this machine (2 CPU cores, torch 2.13 CPU) are in the report of issue 5 and in
-bench/train.py; the default preset's model/window were sized from them.
+Sizing of `default` (bench/train.py, torch 2.13 CPU, 1 thread, 100-frame episodes, CPU-seconds so that the
+numbers hold on a shared machine): one AdamW step on 4 windows x 30 segments costs 1.1 CPU-s with the 8 x 12
+memory (~110 segments per CPU-s) and 0.7 CPU-s without (~170). 1,500 steps = 180k segments, ~33 epochs of 50
+demonstrations of ~110 frames, in ~28 CPU-min: under 30 min on 2 cores. LingBot-VA's 2 x 2 latent patches
+(32 tokens per frame instead of 8) halve the throughput, hence 4 x 4; the window is the paper's 30 frames,
+which the tasks' evidence gaps are built around (pipeline/tasks/base.py).
 """
 
 import difflib
@@ -43,7 +47,8 @@ class ObjectiveConfig:
     noisy_history_p: float = 0.5  # probability a sample's clean video history is re-noised (LingBot-VA, DESIGN §5)
     kv_dropout: float = 0.3  # clean history tokens dropped from the attention context in training (Sec. IV)
     truncation: int = 4  # memory writes a loss backpropagates into: four-segment truncated BPTT (Sec. IV)
-    segments: int = 16  # S: segments per training window processed by one transformer pass
+    segments: int = 30  # S: segments per training window, one transformer pass; = the window, so training sees
+    # the context lengths inference sees
     skip_video_prob: float = 0.0  # noisy actions trained without their segment's video (Fast-WAM); 0 = LingBot-VA
 
     def __post_init__(self):
@@ -85,9 +90,9 @@ class TrainConfig:
 
     lr: float = 3e-4  # AdamW learning rate; from scratch, so far above the paper's fine-tuning 1e-5
     weight_decay: float = 0.01  # AdamW decoupled weight decay
-    batch_size: int = 4  # episode windows per step
+    batch_size: int = 4  # episode windows per step: 120 segments at S = 30
     grad_accum: int = 1  # micro-batches per optimiser step
-    steps: int = 2000  # optimiser steps
+    steps: int = 1500  # optimiser steps; ~33 epochs of 50 demonstrations in < 30 min on 2 cores (bench/train.py)
     warmup: int = 100  # linear learning-rate warm-up steps
     grad_clip: float = 1.0  # global gradient-norm clip (LingBot-VA clips at 2.0)
     seed: int = 0  # torch seed of the run
@@ -226,7 +231,7 @@ def _paper() -> Preset:
         name="paper",
         encoder=EncoderConfig(image_size=128, latent_channels=8, widths=(32, 64, 128)),  # 128 px -> 8 x 16 x 16
         model=ModelConfig(
-            backbone=BackboneConfig(d_model=D, layers=12, heads=8, latent_size=16, window=30),  # window 30
+            backbone=BackboneConfig(d_model=D, layers=12, heads=8, latent_size=16, patch=2, window=30),  # LingBot-VA 2x2
             memory=MemoryConfig(banks=8, slots=12, dim=D, proj_dim=128, progress_bins=10),  # 8 x 12, B = 10
             objective=ObjectiveConfig(lambda_div=1e-3, lambda_prog=1e-2, kv_dropout=0.3, truncation=4, segments=30),
         ),

@@ -23,7 +23,6 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable
 
 import numpy as np
 import torch
@@ -125,7 +124,7 @@ class ImageAutoencoder(nn.Module):
         out = [self._normalize(self._encode_raw(self._to_input(x[i:i + self.cfg.chunk])))
                for i in range(0, x.shape[0], self.cfg.chunk)]
         z = torch.cat(out) if out else torch.zeros(0, *self.latent_shape, device=self.latent_mean.device)
-        return z.reshape(*lead, *self.latent_shape)
+        return z.reshape(*lead, *self.latent_shape)  # (N, [V,] C, h, w)
 
     @torch.no_grad()
     def decode(self, latents, as_uint8: bool = True):
@@ -137,7 +136,7 @@ class ImageAutoencoder(nn.Module):
         out = [self.decoder(z[i:i + self.cfg.chunk]) for i in range(0, z.shape[0], self.cfg.chunk)]
         x = torch.cat(out) if out else torch.zeros(0, 3, self.cfg.image_size, self.cfg.image_size)
         x = ((x.clamp(-1, 1) + 1) / 2).permute(0, 2, 3, 1)  # (N V, H, W, 3) in [0, 1]
-        x = x.reshape(*lead, *x.shape[1:])
+        x = x.reshape(*lead, *x.shape[1:])  # (N, [V,] H, W, 3)
         return (x * 255).round().to(torch.uint8) if as_uint8 else x
 
     def freeze(self) -> "ImageAutoencoder":
@@ -163,7 +162,7 @@ def _batches(frames, batch_size, generator):
     else:
         for batch in frames:
             b = torch.as_tensor(np.asarray(batch) if not torch.is_tensor(batch) else batch)
-            yield b.reshape(-1, *b.shape[-3:])
+            yield b.reshape(-1, *b.shape[-3:])  # (n V, H, W, 3)
 
 
 def fit(model: ImageAutoencoder, frames, steps: int, *, batch_size: int = 32, lr: float = 2e-3, seed: int = 0,
@@ -208,7 +207,7 @@ def fit(model: ImageAutoencoder, frames, steps: int, *, batch_size: int = 32, lr
     model.eval()
     if torch.is_tensor(frames) or isinstance(frames, np.ndarray):
         x = torch.as_tensor(frames)
-        x = x.reshape(-1, *x.shape[-3:])
+        x = x.reshape(-1, *x.shape[-3:])  # (N V, H, W, 3)
         calib = x[torch.randperm(x.shape[0], generator=gen)[:calibration_frames]]
     else:
         calib = torch.cat(recent)[-calibration_frames:]

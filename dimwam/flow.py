@@ -54,7 +54,7 @@ def sample_sigma(shape, shift: float, *, low: float = 0.0, high: float = 1.0, ge
 
 def _expand(sigma, x):
     """sigma (B, S) -> (B, S, 1, ..., 1) broadcastable against x (B, S, ...)."""
-    return sigma.reshape(sigma.shape + (1,) * (x.dim() - sigma.dim())).to(x.dtype)
+    return sigma.reshape(sigma.shape + (1,) * (x.dim() - sigma.dim())).to(x.dtype)  # (B, S, 1, ..., 1)
 
 
 def add_noise(x, noise, sigma):

@@ -47,7 +47,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, memory_mask
+from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, memory_mask, partition
 from dimwam.config import ModelConfig
 from dimwam.flow import add_noise, euler_sample, sample_sigma
 from dimwam.memory import DHEM, MemoryReadout, MemoryState, diversity_loss, progress_targets, write_events
@@ -150,8 +150,12 @@ class WorldActionModel(nn.Module):
         tau = dhem.cfg.decay
         B, Fr = features.shape[:2]
         S = segments.shape[1]
-        cands = dhem.writer(features.flatten(0, 1)).unflatten(0, (B, Fr))  # (B, F, K, D) with gradient
         first = (segments - trunc).clamp_min(0)  # (B, S) first write that carries gradient
+        lo = int(first.min())  # frames before lo can get no gradient: extract their candidates without a graph
+        with torch.no_grad():
+            early = dhem.writer(features[:, :lo].flatten(0, 1)).unflatten(0, (B, lo))  # (B, lo, K, D)
+        late = dhem.writer(features[:, lo:].flatten(0, 1)).unflatten(0, (B, Fr - lo))  # (B, F-lo, K, D)
+        cands = torch.cat([early, late], dim=1)  # (B, F, K, D)
         chain = [dhem.init_state(B)]  # M_0 .. M_max(first), no gradient
         with torch.no_grad():
             detached = cands.detach()
@@ -161,22 +165,22 @@ class WorldActionModel(nn.Module):
         stacked = [torch.stack([getattr(m, f) for m in chain], 1)[rows, first].flatten(0, 1)  # (B S, K, N, ...)
                    for f in ("tokens", "time", "mass", "valid")]
         state = MemoryState(*stacked)  # M_{i - trunc}, detached: the truncation boundary
-        for r in range(trunc):  # eq: Algorithm 1 applied to the last `trunc` real frames, with gradient
+        for r in range(trunc):  # alg:memory_update on the last `trunc` real frames, with gradient
             j = first + r  # (B, S) frame written at this step
             cand = cands[rows, j.clamp(max=Fr - 1)].flatten(0, 1)  # (B S, K, D)
-            new = write_events(state, cand, j.flatten().to(cand.dtype), tau=tau)
-            state = _select((j < segments).flatten(), new, state)
+            new = write_events(state, cand, j.flatten().to(cand.dtype), tau=tau)  # alg:memory_update, t (B S,)
+            state = _select((j < segments).flatten(), new, state)  # only writes of frames before segment i
         readout: MemoryReadout = dhem.read(state, segments.flatten().float())  # eq:memory_readout, pi_cur = i
-        logits = dhem.progress(readout).unflatten(0, (B, S)) if self.cfg.progress_head else None
+        logits = dhem.progress(readout).unflatten(0, (B, S)) if self.cfg.progress_head else None  # (B, S, P)
         M = readout.tokens.shape[1]
-        return MemoryRead(readout.tokens.reshape(B, S, M, -1), readout.positions.reshape(B, S, M),
-                          readout.mask.reshape(B, S, M), state, logits)
+        return MemoryRead(readout.tokens.reshape(B, S, M, -1), readout.positions.reshape(B, S, M),  # (B, S, M, D)
+                          readout.mask.reshape(B, S, M), state, logits)  # (B, S, M)
 
     # --- the teacher-forced forward
 
     def denoise_window(self, frame, noisy_video, sigma_video, clean_video, clean_sigma, noisy_action, sigma_action,
                        clean_action, text, text_mask, memory: MemoryRead | None = None, clean_keep=None,
-                       hide_video=None):
+                       hide_video=None, dense: bool = False):
         """One transformer pass over [noisy video | clean video | noisy action | clean action] of S segments.
 
         frame (B, S) long: consecutive absolute segment indices (RoPE frame coordinates and pi_cur);
@@ -184,7 +188,8 @@ class WorldActionModel(nn.Module):
         noisy_action, clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
         memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
         [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or
-        None: these segments' noisy actions do not see their clean video (Fast-WAM training).
+        None: these segments' noisy actions do not see their clean video (Fast-WAM training); dense: use the dense
+        mask (the reference) instead of its exact `partition` (the fast path; tests check they agree).
         Returns the velocity predictions of the noisy tokens: video (B, S, V, C, h, w), actions (B, S, J, A).
         """
         bb, c = self.backbone, self.cfg.backbone
@@ -207,12 +212,17 @@ class WorldActionModel(nn.Module):
             own = ((tok.noisy & tok.action)[:, None] & (~tok.noisy & ~tok.action)[None, :]
                    & (tok.segment[:, None] == tok.segment[None, :]))  # (L, L)
             mask = mask & ~(own[None] & hide_video[:, tok.segment][:, :, None])
-        mem = None
+        mem, mmask = None, None
         if memory is not None:
             M = memory.tokens.shape[2]
             mmask = memory_mask(tok.segment, tok.noisy, seg.repeat_interleave(M), memory.mask.flatten(1))  # (B, L, S M)
-            mask = torch.cat([mask.expand(B, -1, -1), mmask], dim=2)
-            mem = (memory.tokens.flatten(1, 2), memory.positions.flatten(1, 2))  # (B, S M, D), (B, S M)
+            mem = (memory.tokens, memory.positions)  # (B, S, M, D), (B, S, M) grouped per segment
+        if dense:  # the reference: one attention over [sequence | all memory] under the dense mask
+            if memory is not None:
+                mask = torch.cat([mask.expand(B, -1, -1), mmask], dim=2)
+                mem = (mem[0].flatten(1, 2), mem[1].flatten(1, 2))  # (B, S M, D), (B, S M)
+        else:  # the same attention, re-partitioned to skip the keys the mask hides (backbone.partition)
+            mask = partition(tok, mask, mmask, S)
         hidden, _ = bb(tok, mask, text, text_mask, memory=mem)
         return bb.video_head(hidden[:, :nv]), bb.action_head(hidden[:, 2 * nv:2 * nv + na])
 
@@ -285,14 +295,14 @@ class WorldActionModel(nn.Module):
         total = l_video + l_action
         terms = {"video": l_video, "action": l_action}
         if mem is not None:
-            flat = seg_valid.flatten()
+            flat = seg_valid.flatten()  # (B S,) rows of mem.state
             l_div = diversity_loss(_rows(mem.state, flat)) if flat.any() else total.new_zeros(())  # eq:diversity_loss
             total = total + obj.lambda_div * l_div
             terms["div"] = l_div
             if mem.progress_logits is not None:  # eq:progress_loss
                 y = progress_targets(idx, episode_frames[:, None].expand(B, S), cfg.memory.progress_bins).to(dev)
-                l_prog = F.cross_entropy(mem.progress_logits.flatten(0, 1)[flat], y.flatten()[flat]) \
-                    if flat.any() else total.new_zeros(())
+                logits = mem.progress_logits.flatten(0, 1)  # (B S, P) against bins y (B S,)
+                l_prog = F.cross_entropy(logits[flat], y.flatten()[flat]) if flat.any() else total.new_zeros(())
                 total = total + obj.lambda_prog * l_prog
                 terms["prog"] = l_prog
         terms["total"] = total

@@ -115,6 +115,30 @@ def test_memory_is_visible_only_to_noisy_tokens_of_its_segment():
     assert not mm[1, :, 1].any() and torch.equal(mm[1, :, 2], expect[:, 2])
 
 
+def test_partition_regroups_the_dense_mask_and_refuses_masks_it_cannot_split():
+    from dimwam.backbone import Tokens, partition
+
+    seg, action, noisy = _sequence()
+    L = seg.numel()
+    tok = Tokens(torch.zeros(1, L, 4), None, None, None, seg, action, noisy)
+    mask = block_mask(seg, action, noisy, seg, action, noisy, W)[None]
+    M = 3
+    mm = memory_mask(seg, noisy, torch.arange(S).repeat_interleave(M), torch.ones(1, S * M, dtype=torch.bool))
+    lay = partition(tok, mask, mm, S)
+    assert lay.noisy.shape == (S, NV + NA) and (seg[lay.noisy] == torch.arange(S)[:, None]).all()
+    assert torch.equal(lay.mask_clean[0], mask[0][~noisy][:, ~noisy])
+    Lc = int((~noisy).sum())
+    for s in range(S):  # each noisy row: its clean keys, its own block's noisy keys, its own memory
+        rows = lay.noisy[s]
+        assert torch.equal(lay.mask_noisy[0, s, :, :Lc], mask[0][rows][:, ~noisy])
+        assert torch.equal(lay.mask_noisy[0, s, :, Lc:Lc + NV + NA], mask[0][rows][:, lay.noisy[s]])
+        assert lay.mask_noisy[0, s, :, Lc + NV + NA:].all()
+    bad = mask.clone()
+    bad[0, lay.noisy[3, 0], lay.noisy[2, 0]] = True  # a noisy token seeing another segment's noisy token
+    with pytest.raises(ValueError, match="not partitionable"):
+        partition(tok, bad, None, S)
+
+
 # -----------------------------------------------------------------------------
 # shapes, tokens, RoPE
 

@@ -249,6 +249,28 @@ def test_memory_tokens_never_enter_the_kv_cache():
     assert not torch.allclose(za, zb) and not torch.allclose(aa, ab)  # memory does condition the prediction
 
 
+def test_partitioned_attention_equals_the_dense_mask():
+    # the training fast path (backbone.partition) must be an exact re-partition of the dense block mask,
+    # with every training-time mask edit: clean-KV dropout and hidden video
+    m = _model()
+    B, F = 2, 8
+    Z = _latents(B, F)
+    g = torch.Generator().manual_seed(5)
+    frame = torch.arange(F)[None].expand(B, F) + torch.tensor([[0], [3]])
+    a = torch.randn(B, F, 4, 8, generator=g)
+    sv, sa, cs = torch.rand(B, F, generator=g), torch.rand(B, F, generator=g), torch.rand(B, F, generator=g)
+    text, tmask = m.encode_instruction(TEXT, B)
+    mem = m.memory_readouts(m.event_features(_latents(B, F + 3, seed=1)), frame)
+    c = DEBUG.backbone
+    keep = torch.rand(B, F * (c.tokens_per_frame + c.actions_per_segment), generator=g) > 0.3
+    hide = torch.rand(B, F, generator=g) > 0.5
+    args = (frame, torch.randn_like(Z), sv, Z, cs, torch.randn_like(a), sa, a, text, tmask, mem, keep, hide)
+    with torch.no_grad():
+        fast, ref = m.denoise_window(*args), m.denoise_window(*args, dense=True)
+    for x, y in zip(fast, ref):
+        assert torch.allclose(x, y, atol=1e-5), (x - y).abs().max()
+
+
 def test_stream_checks_its_inputs():
     m = WorldActionModel(DEBUG)
     p = m.stream(TEXT, batch=2)

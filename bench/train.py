@@ -1,0 +1,110 @@
+"""Throughput of the world action model on this machine (issue 5): training segments/s and streaming latency.
+
+Training: AdamW steps of `WorldActionModel.loss` on synthetic episodes shaped like the data (F frames, J = 4
+actions per frame), batch windows of S = objective.segments segments starting at frame F - S, so memory is written
+from frame 0 through F - 1 as in `dimwam train`. A "segment" is one (latent frame, action chunk) pair carrying
+loss; segments/s = batch x S / seconds per optimiser step (forward + backward + AdamW). The median of the timed
+steps is reported, after warm-up steps, because absolute times drift on shared machines; CPU-seconds per step
+(process time) are printed too: with --threads 1 they measure the work even when other jobs share the cores.
+
+Streaming: one episode, ms per `observe` and per `predict` (default Euler steps, and skip_video) once the KV
+cache is full.
+
+    python bench/train.py                                  # debug and default, with and without memory
+    python bench/train.py --preset default --variant 4x8 --batch 8 --threads 2
+"""
+
+import argparse
+import os
+import statistics
+import time
+
+import torch
+
+from dimwam.config import get_preset
+from dimwam.wam import ACTIONS, INSTRUCTION, LATENTS, START, WorldActionModel
+
+
+def train_speed(preset, batch, frames, steps, warmup=2):
+    m = WorldActionModel(preset.model)
+    c, S = preset.model.backbone, preset.model.objective.segments
+    S = min(S, frames)
+    g = torch.Generator().manual_seed(0)
+    lat = torch.randn(batch, frames, c.cameras, c.latent_channels, c.latent_size, c.latent_size, generator=g)
+    act = torch.randn(batch, frames * c.actions_per_segment, c.action_dim, generator=g)
+    b = {LATENTS: lat, ACTIONS: act, INSTRUCTION: "put the block back where it started",
+         START: torch.full((batch,), frames - S)}
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-4)
+    times, cpu = [], []
+    for i in range(warmup + steps):
+        t, c0 = time.perf_counter(), time.process_time()
+        loss, _ = m.loss(b, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i >= warmup:
+            times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c0)
+    dt, ct = statistics.median(times), statistics.median(cpu)
+    return sum(p.numel() for p in m.parameters()), dt, batch * S / dt, ct
+
+
+@torch.no_grad()
+def stream_speed(preset, segments=None):
+    m = WorldActionModel(preset.model).eval()
+    c = preset.model.backbone
+    n = segments or c.window + 4
+    policy = m.stream("put the block back where it started", batch=1)
+    frame = torch.randn(1, c.cameras, c.latent_channels, c.latent_size, c.latent_size)
+    act = torch.zeros(1, c.actions_per_segment, c.action_dim)
+    obs, pred, skip = [], [], []
+    for i in range(n):
+        t = time.perf_counter()
+        policy.observe(frame, None if i == 0 else act)
+        obs.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        policy.predict()
+        pred.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        policy.predict(skip_video=True)
+        skip.append(time.perf_counter() - t)
+    tail = slice(c.window, None)  # cache full
+    return (1e3 * statistics.median(obs[tail]), 1e3 * statistics.median(pred[tail]),
+            1e3 * statistics.median(skip[tail]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", nargs="*", default=["debug", "default"])
+    ap.add_argument("--variant", nargs="*", default=[None, "lingbot-va"], help="None = the preset's own memory")
+    ap.add_argument("--batch", type=int, default=None, help="windows per step (default: the preset's batch size)")
+    ap.add_argument("--frames", type=int, default=100, help="frames per synthetic episode (memory written from 0)")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-stream", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average "
+          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, {args.frames}-frame episodes")
+    for name in args.preset:
+        for variant in args.variant:
+            v = None if variant in (None, "None", "own") else variant
+            p = get_preset(name, variant=v)
+            batch = args.batch or p.train.batch_size
+            params, dt, sps, ct = train_speed(p, batch, args.frames, args.steps)
+            b = p.model.backbone
+            mem = p.model.memory
+            line = (f"{name}/{v or 'dim-wam'}: {params / 1e6:.2f} M params, D {b.d_model} x {b.layers} layers, "
+                    f"{b.tokens_per_frame} video tokens/frame, window {b.window}, S {p.model.objective.segments}, "
+                    f"memory {f'{mem.banks}x{mem.slots}' if mem else 'none'}; batch {batch}: "
+                    f"{dt:.2f} s/step, {sps:.1f} training segments/s ({ct:.2f} CPU-s/step)")
+            if not args.no_stream:
+                o, pr, sk = stream_speed(p)
+                fl = p.model.flow
+                line += (f"; stream: observe {o:.1f} ms, predict ({fl.steps_video}+{fl.steps_action} steps) "
+                         f"{pr:.1f} ms, predict skip_video {sk:.1f} ms")
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
