@@ -148,7 +148,7 @@ def plot_retained_events(trace: MemoryTrace, path: Path) -> Path:
     plt = _plt()
     T, K, N = trace.time.shape
     J = trace.J
-    fig, axes = plt.subplots(K, 1, figsize=(8, 0.9 + 1.25 * K), sharex=True, sharey=True, squeeze=False)
+    fig, axes = plt.subplots(K, 1, figsize=(8, 1.4 + 1.25 * K), sharex=True, sharey=True, squeeze=False)
     colours = plt.get_cmap("tab10")
     scale = 40.0 / max(1.0, float(trace.mass[trace.valid].max()) if trace.valid.any() else 1.0)
     every = max(1, -(-T // MAX_COLUMNS))  # draw every `every`-th decision (and the last): dots stay apart
@@ -169,7 +169,7 @@ def plot_retained_events(trace: MemoryTrace, path: Path) -> Path:
             if k == 0:
                 ax.text(step / J, 1.02, name, transform=ax.get_xaxis_transform(), fontsize=7, rotation=30,
                         ha="left", va="bottom")
-        ax.set_ylabel(f"bank {k}", fontsize=8)
+        ax.text(0.005, 0.95, f"bank {k}", transform=ax.transAxes, fontsize=8, va="top", weight="bold")
         ax.tick_params(labelsize=7)
     axes[-1, 0].set_xlabel(f"decision (segment; {J} control steps each) — task progress →")
     fig.supylabel("retained event timestamp (segment)", fontsize=9)
