@@ -35,6 +35,13 @@ Design choices (where the paper is silent or we had to pick):
 - The progress head is LayerNorm + Linear on the mean of the valid readout tokens (with bank embeddings,
   before any rotation: RoPE acts on attention scores, not on pooled content).
 - A bank with no valid slot has bank mean 0 and contributes 0 to the diversity loss.
+
+How `write_events` batches Algorithm 1: every test of the algorithm is evaluated for all B*K banks at once,
+the first that passes picks the bank's return path, and each return path is a fixed slot map (a row of
+`_return_paths`) into the bank's pool [slot 0, ..., slot N-1, e_new, e_pq]; one row gather builds the new
+banks. The choice is made under no_grad (it is discrete); tokens reach the new state only through gathers and
+the mass-weighted mean, so gradients flow to the candidates they came from. The cost is about a hundred
+small tensor ops per write whatever B*K is (bench/memory.py measures it against the loop reference).
 """
 
 import functools
@@ -138,10 +145,6 @@ class Branch(IntEnum):
     MERGE = 5  # fuse (p*, q*), compact, e_N to N-1, e_new at N
 
 
-# which slot parameter each branch takes, as an index into [pair p*, duplicate r, hole f] (0 when unused)
-_PARAM_OF_BRANCH = torch.tensor([0, 0, 1, 2, 0, 0])
-
-
 @functools.lru_cache(maxsize=None)
 def _return_paths(N: int, device: torch.device) -> torch.Tensor:
     """Algorithm 1's return paths as slot maps into a bank's pool [slot 0, ..., slot N-1, e_new, e_pq].
@@ -163,8 +166,8 @@ def _return_paths(N: int, device: torch.device) -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=None)
-def _bank_rows(B: int, K: int, device: torch.device) -> torch.Tensor:
-    return torch.arange(B * K, device=device).view(B, K, 1)  # (B, K, 1) flat bank index
+def _pool_rows(B: int, K: int, P: int, device: torch.device) -> torch.Tensor:
+    return torch.arange(0, B * K * P, P, device=device).view(B, K, 1)  # (B, K, 1) first row of each pool
 
 
 def _priority(cos, dt, tau):
@@ -181,8 +184,8 @@ def merge_priority(m_p, m_q, t_p, t_q, tau):
 
 
 def _first_true(x):
-    """Index of the first True along the last dim (0 when none)."""
-    return x.to(torch.uint8).argmax(dim=-1)
+    """Index of the first True along the last dim (0 when none): max returns the first maximal index."""
+    return x.max(dim=-1).indices
 
 
 def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=False):
@@ -202,59 +205,58 @@ def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=F
     dtype, device = candidates.dtype, candidates.device
     if state.tokens.dtype != dtype or state.tokens.device != device:
         state = state.to(device=device, dtype=dtype)
-    tok, time, mass, valid = state.tokens, state.time, state.mass, state.valid
-    t_new = torch.as_tensor(t, dtype=dtype, device=device).expand(B)[:, None, None].expand(B, K, 1)  # (B, K, 1)
+    if isinstance(t, (int, float)):
+        t_new = torch.full((B, K, 1), float(t), dtype=dtype, device=device)  # (B, K, 1)
+    else:
+        t_new = torch.as_tensor(t).to(dtype=dtype, device=device).expand(B).view(B, 1, 1).expand(B, K, 1)
+    # each bank's pool [slot 0, ..., slot N-1, e_new, e_pq]; e_pq, the merge of (p*, q*), is filled in below
+    u = candidates[:, :, None]  # (B, K, 1, D)
+    tok = torch.cat([state.tokens, u, u], dim=2)  # (B, K, N+2, D)
+    time = torch.cat([state.time, t_new, t_new], dim=2)  # (B, K, N+2)
+    mass = torch.cat([state.mass, torch.ones_like(t_new).expand(B, K, 2)], dim=2)  # (B, K, N+2)
+    valid = torch.cat([state.valid, torch.ones_like(state.valid[..., :2])], dim=2)  # (B, K, N+2)
 
     with torch.no_grad():  # choosing the return path is discrete: no gradient flows through priorities
-        norm = tok.norm(dim=-1)  # (B, K, N), shared by every cosine below
-        # eq:eligible_adjacent_pairs: middle pairs (s, s+1), 1 <= s <= N-3 here (0-indexed), both valid,
-        # followed by (latest, candidate) for eq:new_event_redundancy
-        dot = torch.cat([torch.linalg.vecdot(tok[:, :, 1:-2], tok[:, :, 2:-1]),
-                         torch.linalg.vecdot(tok[:, :, -1:], candidates[:, :, None])], dim=-1)  # (B, K, N-2)
-        norms = torch.cat([norm[..., 1:-2] * norm[..., 2:-1], norm[..., -1:] * candidates.norm(dim=-1)[..., None]],
-                          dim=-1)  # (B, K, N-2)
-        dt = torch.cat([time[..., 1:-2] - time[..., 2:-1], time[..., -1:] - t_new], dim=-1)  # (B, K, N-2)
-        rho = _priority(dot / norms.clamp_min(EPS), dt, tau)  # (B, K, N-2) eq:merge_priority
+        # priorities of adjacent pool slots (s, s+1), s = 1..N-1: the middle pairs s <= N-3, then
+        # (middle end, latest), never eligible, then (latest, e_new)
+        norm = tok.norm(dim=-1)[..., 1:N + 1]  # (B, K, N); on the contiguous pool, half the time of a slice's
+        x, ts = tok[:, :, 1:N + 1], time[..., 1:N + 1]  # (B, K, N, D), (B, K, N)
+        cos = torch.linalg.vecdot(x[:, :, :-1], x[:, :, 1:]) / (norm[..., :-1] * norm[..., 1:]).clamp_min(EPS)
+        rho = _priority(cos, ts[..., 1:] - ts[..., :-1], tau)  # (B, K, N-1) eq:merge_priority
         rho_new = rho[..., -1]  # (B, K) eq:new_event_redundancy
-        rho = rho[..., :-1].masked_fill(~(valid[..., 1:-2] & valid[..., 2:-1]), float("-inf"))  # (B, K, N-3)
+        eligible = valid[..., 1:N - 2] & valid[..., 2:N - 1]  # (B, K, N-3) eq:eligible_adjacent_pairs
+        rho = rho[..., :N - 3].masked_fill(~eligible, float("-inf"))  # (B, K, N-3)
         pair = rho.argmax(dim=-1, keepdim=True)  # (B, K, 1) eq:selected_merge_pair, p* = pair + 1; earliest on ties
-        rho_star = rho.gather(-1, pair)  # (B, K, 1)
+        rho_star = rho.gather(-1, pair)[..., 0]  # (B, K)
 
-        duplicate = valid & (time == time[..., :1])  # (B, K, N) initialisation duplicates, t_r = t_1
-        middle_dup, middle_hole = duplicate[..., 1:-1], ~valid[..., 1:-1]  # (B, K, N-2)
+        duplicate = valid[..., :N] & (time[..., :N] == time[..., :1])  # (B, K, N) initialisation duplicates
+        middle_dup, middle_hole = duplicate[..., 1:-1], ~valid[..., 1:N - 1]  # (B, K, N-2)
         tests = torch.stack([  # (B, K, 6) the tests of Algorithm 1, in its order (= the Branch order)
             ~valid[..., 0],  # uninitialised
             duplicate[..., -1],  # t_N = t_1
             middle_dup.any(-1),
             middle_hole.any(-1),
-            rho_new >= rho_star[..., 0],  # eq:adaptive_write_threshold
+            rho_new >= rho_star,  # eq:adaptive_write_threshold
             torch.ones_like(rho_new, dtype=torch.bool),  # otherwise: merge
         ], dim=-1)
         branch = _first_true(tests)  # (B, K) the first return path whose test passes
-        param = torch.cat([pair, _first_true(middle_dup)[..., None], _first_true(middle_hole)[..., None]], dim=-1)
-        param = param.gather(-1, _PARAM_OF_BRANCH.to(device)[branch][..., None])[..., 0]  # (B, K)
-        src = _return_paths(N, device)[branch, param]  # (B, K, N)
+        dup, hole, pair = _first_true(middle_dup), _first_true(middle_hole), pair[..., 0]  # (B, K) each
+        param = torch.stack([pair, pair, dup, hole, pair, pair], dim=-1).gather(-1, branch[..., None])  # Branch order
+        src = _return_paths(N, device)[branch, param[..., 0]]  # (B, K, N) slot map of each bank's return path
 
-    # eq:mass_merge of (p*, q*), computed for every bank and used by the merging ones
-    pq = torch.cat([pair + 1, pair + 2], dim=-1)  # (B, K, 2) slots p*, q*
-    bank = _bank_rows(B, K, device)  # (B, K, 1)
-    m = tok.reshape(B * K * N, D).index_select(0, (bank * N + pq).flatten()).view(B, K, 2, D)  # (B, K, 2, D)
+    # eq:mass_merge of (p*, q*), computed for every bank, used by the merging ones; in place into the pool,
+    # whose old values no backward needs
+    pq = torch.stack([pair + 1, pair + 2], dim=-1)  # (B, K, 2) slots p*, q*
+    bank = _pool_rows(B, K, N + 2, device)  # (B, K, 1) first row of each bank's pool in tok.view(-1, D)
+    m = tok.view(-1, D).index_select(0, (bank + pq).flatten()).view(B, K, 2, D)  # (B, K, 2, D) m_p, m_q
     a = mass.gather(-1, pq)  # (B, K, 2) alpha_p, alpha_q; masses carry no gradient
-    mass_pq = a.sum(-1, keepdim=True)  # (B, K, 1) alpha_pq
-    w = a / mass_pq.clamp_min(EPS)  # (B, K, 2) clamp: banks with holes are computed, never used
-    m_pq = w[..., None, :] @ m  # (B, K, 1, D)
-    t_pq = (w * time.gather(-1, pq)).sum(-1, keepdim=True)  # (B, K, 1), between t_p and t_q: stays chronological
+    mass[..., N + 1] = a.sum(-1)  # alpha_pq
+    w = a / mass[..., N + 1:].clamp_min(EPS)  # (B, K, 2) clamp: banks with holes are computed, never used
+    tok[:, :, N + 1] = (w[..., None] * m).sum(2)  # m_pq
+    time[..., N + 1] = (w * time.gather(-1, pq)).sum(-1)  # t_pq, between t_p and t_q: stays chronological
 
-    # each bank's return path is one gather from its pool [slot 0, ..., slot N-1, e_new, e_pq]
-    pool = torch.cat([tok, candidates[:, :, None], m_pq], dim=2)  # (B, K, N+2, D)
-    rows = (bank * (N + 2) + src).flatten()  # (B*K*N,) rows of pool.view(B*K*(N+2), D)
-    true = torch.ones_like(valid[..., :2])  # (B, K, 2)
-    new = MemoryState(
-        pool.view(B * K * (N + 2), D).index_select(0, rows).view(B, K, N, D),  # (B, K, N, D)
-        torch.cat([time, t_new, t_pq], dim=2).gather(-1, src),
-        torch.cat([mass, torch.ones_like(t_new), mass_pq], dim=2).gather(-1, src),
-        torch.cat([valid, true], dim=2).gather(-1, src),
-    )
+    new = MemoryState(tok.view(-1, D).index_select(0, (bank + src).flatten()).view(B, K, N, D),  # (B, K, N, D)
+                      time.gather(-1, src), mass.gather(-1, src), valid.gather(-1, src))
     return (new, branch) if return_branch else new
 
 

@@ -80,16 +80,15 @@ def from_banks(banks: list) -> MemoryState:
     )
 
 
-def reference_write_events(state: MemoryState, candidates, t, tau=None):
-    """Loop over episodes and banks; returns (MemoryState, (B, K) branch codes) like write_events."""
-    B, K, N, _ = state.tokens.shape
-    tau = float(N - 1) if tau is None else tau
+def reference_write_banks(banks: list, candidates, t, tau: float):
+    """Loop over episodes and banks, updating the nested lists `banks` [B][K] in place; (B, K) branch codes."""
+    B, K = len(banks), len(banks[0])
     t = torch.as_tensor(t, dtype=torch.float64).expand(B)
-    banks, branches = to_banks(state), torch.zeros(B, K, dtype=torch.long)
+    branches = torch.zeros(B, K, dtype=torch.long)
     for b in range(B):
         for k in range(K):
             banks[b][k], branches[b, k] = reference_update(banks[b][k], candidates[b, k], float(t[b]), tau)
-    return from_banks(banks), branches
+    return branches
 
 
 # -----------------------------------------------------------------------------
@@ -115,6 +114,12 @@ def sparse_start(state: MemoryState) -> MemoryState:
     middle[..., 1:-1] = True
     return MemoryState(state.tokens.masked_fill(middle[..., None], 0), state.time.masked_fill(middle, 0),
                        state.mass.masked_fill(middle, 0), state.valid & ~middle)
+
+
+def empty_episode(state: MemoryState, b: int) -> MemoryState:
+    """The state with episode b's memory uninitialised, as when a new episode takes over that batch row."""
+    keep = (torch.arange(state.valid.shape[0]) != b)[:, None, None]  # (B, 1, 1)
+    return MemoryState(state.tokens * keep[..., None], state.time * keep, state.mass * keep, state.valid & keep)
 
 
 def assert_same_state(a: MemoryState, b: MemoryState):
@@ -148,19 +153,23 @@ def write1(state, u, t, tau=None):
     (2, 2, 4, 3, 30, True, True),  # the smallest bank: a single eligible pair
 ])
 def test_algorithm1_matches_loop_reference_on_every_return_path(B, K, N, D, T, sparse, per_episode_t):
-    """Algorithm 1 (all return paths), eq:merge_priority .. eq:mass_merge: batched == per-bank loop."""
+    """Algorithm 1 (all return paths), eq:merge_priority .. eq:mass_merge: batched == per-bank loop.
+    Halfway, episode 0 starts over, so one call mixes the initial fill with the other paths."""
     stream = event_stream(B, K, D, T, seed=B * 1000 + K * 100 + N)
     offset = torch.arange(B, dtype=torch.float64) * 7 if per_episode_t else torch.zeros(B, dtype=torch.float64)
-    state = ref = MemoryState.empty(B, K, N, D, dtype=torch.float64)
+    state = MemoryState.empty(B, K, N, D, dtype=torch.float64)
+    ref = to_banks(state)  # the reference's banks, Python lists
     taken = torch.zeros(len(Branch), dtype=torch.long)
     for i in range(T):
         t = offset + i if per_episode_t else i
         state, branch = write_events(state, stream[i], t, return_branch=True)
-        ref, ref_branch = reference_write_events(ref, stream[i], t)
+        ref_branch = reference_write_banks(ref, stream[i], t, float(N - 1))
         if i == 0 and sparse:
-            state, ref = sparse_start(state), sparse_start(ref)
+            state, ref = sparse_start(state), to_banks(sparse_start(from_banks(ref)))
+        if i == T // 2 and not sparse:
+            state, ref = empty_episode(state, 0), to_banks(empty_episode(from_banks(ref), 0))
         assert torch.equal(branch, ref_branch), f"segment {i}"
-        assert_same_state(state, ref)
+        assert_same_state(state, from_banks(ref))
         taken += torch.bincount(branch.flatten(), minlength=len(Branch))
     expected = set(Branch) - ({Branch.EVICT_DUPLICATE} if sparse else {Branch.FILL_INVALID})
     assert {b for b in Branch if taken[b] > 0} == expected, dict(zip([b.name for b in Branch], taken.tolist()))
