@@ -101,8 +101,9 @@ class MemoryState:
         if self.tokens.dim() != 4:
             raise ValueError(f"tokens must be (B, K, N, D), got shape {tuple(self.tokens.shape)}")
         for name in ("time", "mass", "valid"):
-            if getattr(self, name).shape != self.tokens.shape[:3]:
-                raise ValueError(f"{name} must be {tuple(self.tokens.shape[:3])}, got {tuple(getattr(self, name).shape)}")
+            shape = tuple(getattr(self, name).shape)
+            if shape != self.tokens.shape[:3]:
+                raise ValueError(f"{name} must be {tuple(self.tokens.shape[:3])} like tokens, got {shape}")
 
     @classmethod
     def empty(cls, batch, banks, slots, dim, dtype=torch.float32, device=None) -> "MemoryState":

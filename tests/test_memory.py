@@ -320,6 +320,25 @@ def test_gradient_flows_across_writes_and_stops_at_detach():
     assert (stream.grad[:10] == 0).all() and stream.grad[10:].abs().sum() > 0
 
 
+def test_write_events_gradcheck():
+    """eq:mass_merge and the slot gathers are differentiable: numerical == analytic Jacobian (gradcheck) for a
+    write that merges, discards and fills."""
+    B, K, N, D = 2, 3, 4, 2
+    stream = event_stream(B, K, D, 12, seed=0)
+    state = MemoryState.empty(B, K, N, D, dtype=torch.float64)
+    for i in range(11):
+        state = write_events(state, stream[i], i)
+    state = empty_episode(state, 1)  # episode 1 takes the initial fill
+    _, branch = write_events(state, stream[11], 11, return_branch=True)
+    assert {Branch.INIT, Branch.DISCARD, Branch.MERGE} <= set(branch.flatten().tolist())
+
+    def f(tokens, candidates):
+        return write_events(MemoryState(tokens, state.time, state.mass, state.valid), candidates, 11).tokens
+
+    inputs = (state.tokens.clone().requires_grad_(), stream[11].clone().requires_grad_())
+    assert torch.autograd.gradcheck(f, inputs, fast_mode=True)
+
+
 # -----------------------------------------------------------------------------
 # writing
 
