@@ -166,7 +166,7 @@ def _return_paths(N: int, device: torch.device) -> torch.Tensor:
     return torch.tensor([[rows[b](j + 1) for j in range(N - 2)] for b in Branch], device=device)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=64)
 def _pool_rows(B: int, K: int, P: int, device: torch.device) -> torch.Tensor:
     return torch.arange(0, B * K * P, P, device=device).view(B, K, 1)  # (B, K, 1) first row of each pool
 
