@@ -146,7 +146,7 @@ def test_ddp_two_cpu_processes(encoded, tmp_path):
     ck = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-                        "-m", "stages", "train", str(encoded), "--out", str(ck), "--preset", "debug", "--steps", 2],
+                        "-m", "stages", "train", str(encoded), "--out", str(ck), "--preset", "debug", "--steps", "2"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     rows = [json.loads(x) for x in (ck / "metrics.jsonl").read_text().splitlines()]
