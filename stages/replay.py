@@ -42,7 +42,7 @@ def replay(
         out = out / f"rank{rank}"
     names = [c.resolve().name for c in ckpts]
     if len(set(names)) != len(names):
-        raise typer.BadParameter("checkpoint directory names must differ: they name the models in the tables")
+        raise DimwamError("checkpoint directory names must differ: they name the models in the tables; rename one")
     check_max_steps(max_steps)
     for c in ckpts:
         check_seeds(check_checkpoint(c, tasks, allow_other_task, encoder), seeds)
