@@ -2,9 +2,9 @@
 added to the registry is covered without touching this file:
 
 - the scripted expert succeeds (no cameras: the expert and the success check do not need them);
-- demonstrations are deterministic given the seed: bit for bit when a seed is rerun in an env that ran another
-  seed meanwhile (workers reuse envs), and to float32 precision against what `dimwam collect` recorded for
-  that seed in a worker process with cameras on (rendering does not perturb the simulation);
+- demonstrations are deterministic given the seed: seed 0, run in an env that ran seed 1 before, matches what
+  `dimwam collect` recorded for seed 0 in a fresh worker env with cameras on (no state leaks across resets,
+  rendering does not perturb the simulation), and rerunning a seed in the same process is bit for bit;
 - replaying the recorded actions open-loop from the seed reproduces success and the final simulator state;
 - the memory evidence ends more than one default local window (30 frames x stride 4 = 120 control steps)
   before the decision point, so every episode tests memory;
@@ -25,7 +25,7 @@ from pipeline.tasks import TASK_NAMES, make_task, task_class
 from pipeline.store import EpisodeStore
 from pipeline.tasks.base import DEFAULT_WINDOW, EnvConfig
 
-FAST_SEEDS = (0, 1)  # `collected` holds seed 0 of every task
+FAST_SEEDS = (1, 0)  # seed 0 runs second, in an env that already ran seed 1; `collected` holds seed 0
 WINDOW_FRAMES, FRAME_STRIDE = 30, 4  # the default local window of the issue: 30 frames, one per 4 control steps
 WINDOW_STEPS = WINDOW_FRAMES * FRAME_STRIDE  # = 120
 
@@ -76,18 +76,20 @@ def test_evidence_ends_outside_the_local_window(runs):
 
 
 def test_same_seed_same_actions(runs):
-    """Seed 0 again, after seed 1 ran in the same env: the identical episode (no state leaks across resets)."""
-    seed = FAST_SEEDS[0]
-    rec, qpos = _expert(runs.env, seed)
+    """Seed 1 again, in the env that ran seed 0 since: bit-identical (the first 80 steps, to keep it cheap;
+    the whole episode is compared below against the collected one)."""
+    seed, n = FAST_SEEDS[0], 80
+    rec = run_episode(runs.env, seed, ExpertDriver(), render=False, max_steps=n)
     first = runs.recs[seed]
-    np.testing.assert_array_equal(rec.steps["action"], first.steps["action"])
-    np.testing.assert_array_equal(rec.steps["joint_pos"], first.steps["joint_pos"])
-    np.testing.assert_array_equal(qpos, runs.qpos[seed])
+    assert rec.info["n_steps"] == n
+    np.testing.assert_array_equal(rec.steps["action"], first.steps["action"][:n])
+    np.testing.assert_array_equal(rec.steps["joint_pos"], first.steps["joint_pos"][:n])
     assert rec.info["variant"] == first.info["variant"]
 
 
 def test_same_seed_same_actions_as_collected(runs, collected):
-    """Seed 0 here (no cameras) == seed 0 as `dimwam collect` recorded it (a fresh worker env, cameras on).
+    """Seed 0 here (after seed 1, no cameras) == seed 0 as `dimwam collect` recorded it (a fresh worker env,
+    cameras on), over the whole episode.
     Not bit for bit: workers pin OMP_NUM_THREADS=1 and a different BLAS thread count changes the IK's last
     bits (observe_and_pick_up: 7e-16 at most over a whole episode), so compare to well below float32 noise."""
     store = EpisodeStore.open(collected / STORE_NAME)
