@@ -25,7 +25,13 @@ def info(
         raise DimwamError(f"{path} does not exist; give a directory written by `dimwam collect`")
     store = EpisodeStore.open(store_path)
     bags = store_path.parent / BAGS_NAME
-    s = store.summary(bags_dir=bags if bags.exists() else None)
+    try:
+        s = store.summary(bags_dir=bags if bags.exists() else None)
+    except DimwamError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a junk chunk fails inside zarr's codecs with many exception types
+        raise DimwamError(f"{store_path} is damaged: an array cannot be read ({type(exc).__name__}: {exc}); "
+                          "re-create it with `dimwam collect`".replace("\n", " ")) from None
     if as_json:
         typer.echo(json.dumps(s))
     else:

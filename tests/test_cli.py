@@ -140,11 +140,12 @@ def test_info_on_a_garbage_directory(cli, user_error, tmp_path):
     user_error(cli("info", tmp_path), "not a zarr", "dimwam collect")
 
 
-def test_info_on_a_store_with_junk_in_its_commit_record(cli, user_error, collected_copy):
-    chunk = collected_copy / STORE_NAME / "meta" / "episode_ends" / "c" / "0"
+@pytest.mark.parametrize("array", ["meta/episode_ends", "meta/info", "meta/seed", "data/frame_step"])
+def test_info_on_a_store_with_a_junk_chunk(cli, user_error, collected_copy, array):
+    chunk = collected_copy / STORE_NAME / array / "c" / "0"
     assert chunk.is_file()
     chunk.write_bytes(b"this is not a zstd chunk")
-    user_error(cli("info", collected_copy), "damaged", "episode_ends")
+    user_error(cli("info", collected_copy), "damaged", "dimwam collect")
 
 
 def test_info_on_a_store_missing_its_commit_chunk(cli, collected_copy):
