@@ -19,9 +19,10 @@ from pipeline.dataset import open_stores, store_path
 from pipeline.errors import DimwamError
 from pipeline.store import LATENT, EpisodeStore
 
-# Autoencoder fitting steps per preset (batch 32): debug is for tests; default reconstructs 64 px scenes well
+# Autoencoder fitting steps per preset (batch 32): debug is for tests; default (~0.25-0.7 s a step on 2 shared
+# cores, measured) reconstructs 64 px scenes well
 # enough for the blocks and lamps to stay visible (PSNR printed by `dimwam encode`).
-FIT_STEPS = {"debug": 30, "default": 1500, "paper": 4000}
+FIT_STEPS = {"debug": 30, "default": 600, "paper": 4000}
 MAX_FIT_FRAMES = 20000  # frames held in memory for fitting (~250 MB at 64 px)
 CHUNK = 256  # frames per encode batch
 
