@@ -494,13 +494,20 @@ class Backbone(nn.Module):
         neg = torch.full_like(positions, -1.0)
         return self.rope(torch.stack([positions, neg, neg], dim=-1))
 
-    def forward(self, tokens: Tokens, mask, text, text_mask, prefix=None, memory=None):
+    def memory_kv(self, memory):
+        """Per-block (k, v) of memory tokens (tokens (B, M, D), positions (B, M)), each (B, H, M, E): computed once
+        per decision at inference and passed to `forward` as memory_kv for every denoising step."""
+        cs = self.memory_rope(memory[1])
+        return [block.memory_kv(memory[0], cs) for block in self.blocks]
+
+    def forward(self, tokens: Tokens, mask, text, text_mask, prefix=None, memory=None, memory_kv=None):
         """Run the blocks.
 
         tokens: L current tokens; mask (B|1, L, X) bool over keys [prefix | current | memory];
         text (B, T, D) encoded instruction, text_mask (B, T); prefix: per-block (k, v) of cached clean tokens,
         each (B, H, Lc, E), or None; memory: (tokens (B, M, D), positions (B, M)) or None. Or mask a `Layout`
         (training fast path, `partition`), with memory grouped per segment: (tokens (B, S, M, D), positions (B, S, M)).
+        memory_kv: per-block (k, v) from `memory_kv`, instead of memory (dense masks only).
         Returns hidden (B, L, D) after the output adaLN norm, and per-block (k, v) of the current tokens.
         """
         cs = self.rope(tokens.pos)
@@ -513,7 +520,7 @@ class Backbone(nn.Module):
             mem_cs = self.memory_rope(mem_pos)
         x, kvs = tokens.x, []
         for i, block in enumerate(self.blocks):
-            mem_kv = None
+            mem_kv = memory_kv[i] if memory_kv is not None else None
             if memory is not None:
                 mem_kv = block.memory_kv(mem_tokens, mem_cs)  # each (B, H, M', E)
                 if grouped:

@@ -357,19 +357,27 @@ class StreamingPolicy:
               for l in range(len(entries[0].kv))]
         return kv, torch.cat([e.segment for e in entries]), torch.cat([e.action for e in entries])
 
-    def _run(self, tok: Tokens, i, with_pred: bool, readout: MemoryReadout | None):
-        """Run tokens of segment i against the cache (and memory if given) -> hidden (B, L, D), per-block kv."""
-        prefix, pseg, pact = self._prefix(i, with_pred)
+    def _memory(self, i):
+        """The readout of M_i and its per-block keys/values, once per decision; None without memory."""
+        if self.model.dhem is None:
+            return None
+        readout = self.model.dhem.read(self.memory, float(i))  # eq:memory_readout at pi_cur = i
+        return readout, self.model.backbone.memory_kv((readout.tokens, readout.positions))
+
+    def _run(self, tok: Tokens, i, prefix, memory=None):
+        """Run tokens of segment i against a `_prefix` of the cache, and memory (`_memory`) if given
+        -> hidden (B, L, D), per-block kv of the tokens."""
+        kv, pseg, pact = prefix
         kseg, kact = torch.cat([pseg, tok.segment]), torch.cat([pact, tok.action])
         knoisy = torch.cat([torch.zeros_like(pact), tok.noisy])
         mask = block_mask(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy, self.cfg.backbone.window)[None]
-        mem = None
-        if readout is not None:
+        mem_kv = None
+        if memory is not None:
+            readout, mem_kv = memory
             M = readout.tokens.shape[1]
             mseg = torch.full((M,), i, dtype=torch.long, device=self.device)
             mask = torch.cat([mask.expand(self.B, -1, -1), memory_mask(tok.segment, tok.noisy, mseg, readout.mask)], 2)
-            mem = (readout.tokens, readout.positions)
-        return self.model.backbone(tok, mask, self.text, self.text_mask, prefix=prefix, memory=mem)
+        return self.model.backbone(tok, mask, self.text, self.text_mask, prefix=kv, memory_kv=mem_kv)
 
     def _check_frame(self, latent_frame):
         c = self.cfg.backbone
@@ -400,7 +408,7 @@ class StreamingPolicy:
         zero = torch.zeros(self.B, 1, device=dev)
         bb = m.backbone
         tok = cat_tokens([bb.video_tokens(z, zero, f, seg, False), bb.action_tokens(a[:, None], zero, f, seg, False)])
-        _, kv = self._run(tok, i, with_pred=False, readout=None)
+        _, kv = self._run(tok, i, self._prefix(i, with_pred=False))
         self.cache.append(_CacheEntry(kv, tok.segment, tok.action))
         self.cache = self.cache[-(c.window - 1):] if c.window > 1 else []
         if m.dhem is not None:  # memory is written from real observations only
@@ -426,25 +434,28 @@ class StreamingPolicy:
         steps_action = fl.steps_action if steps_action is None else steps_action
         noise_v = torch.randn((B, c.cameras, c.latent_channels, c.latent_size, c.latent_size), generator=generator).to(dev)
         noise_a = torch.randn((B, c.actions_per_segment, c.action_dim), generator=generator).to(dev)
-        readout = m.dhem.read(self.memory, float(i)) if m.dhem is not None else None
+        memory = self._memory(i)
+        readout = memory[0] if memory is not None else None
         f = torch.full((B, 1), float(i), device=dev)
         seg = torch.tensor([i], device=dev)
         bb = m.backbone
         self.pred = None
+        history = self._prefix(i, with_pred=False)  # the real segments in the window, concatenated once
 
         latents = None
         if not skip_video:
             def velocity_video(x, sigma):
-                hidden, _ = self._run(bb.video_tokens(x[:, None], sigma[:, None], f, seg, True), i, False, readout)
+                hidden, _ = self._run(bb.video_tokens(x[:, None], sigma[:, None], f, seg, True), i, history, memory)
                 return bb.video_head(hidden)[:, 0]
 
             latents = euler_sample(velocity_video, noise_v, steps_video, fl.shift_video)  # (B, V, C, h, w)
             tok = bb.video_tokens(latents[:, None], torch.zeros(B, 1, device=dev), f, seg, False)
-            _, kv = self._run(tok, i, False, None)  # the imagined frame as clean tokens, for the actions to see
+            _, kv = self._run(tok, i, history)  # the imagined frame as clean tokens, for the actions to see
             self.pred = _CacheEntry(kv, tok.segment, tok.action)
+        context = self._prefix(i, with_pred=True)
 
         def velocity_action(x, sigma):
-            hidden, _ = self._run(bb.action_tokens(x[:, None], sigma[:, None], f, seg, True), i, True, readout)
+            hidden, _ = self._run(bb.action_tokens(x[:, None], sigma[:, None], f, seg, True), i, context, memory)
             return bb.action_head(hidden)[:, 0]
 
         actions = euler_sample(velocity_action, noise_a, steps_action, fl.shift_action)  # (B, J, A) normalised
