@@ -7,15 +7,16 @@ from pipeline.errors import DimwamError
 
 
 def _registry():
+    from pipeline.tasks.observe_and_pick_up import ObserveAndPickUp
     from pipeline.tasks.press_button import PressButton
     from pipeline.tasks.put_back_block import PutBackBlock
     from pipeline.tasks.rearrange_blocks import RearrangeBlocks
     from pipeline.tasks.swap_blocks import SwapBlocks
 
-    return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, PressButton)}
+    return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton)}
 
 
-TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "press_button")
+TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button")
 
 
 def resolve_tasks(names) -> list[str]:
