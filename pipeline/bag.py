@@ -36,6 +36,7 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StorageP
 from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML  # rosbags' own YAML dependency
 
+from pipeline.jsonio import json_default
 from pipeline.errors import BagError
 
 BAG_VERSION = 8  # rosbag2 metadata version; see the module docstring
@@ -62,15 +63,7 @@ LATCHED_QOS = Qos(
 )
 
 
-def _json_default(obj: Any) -> Any:
-    """Let numpy scalars and arrays into JSON (seeds, successes and poses usually arrive as numpy)."""
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
+_json_default = json_default
 
 
 def _dumps(meta: Mapping[str, Any]) -> str:

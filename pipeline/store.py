@@ -42,6 +42,7 @@ from typing import Any, Iterable, Iterator, Mapping
 import numpy as np
 import zarr
 
+from pipeline.jsonio import json_default
 from pipeline.errors import StoreError
 
 SCHEMA_VERSION = 1
@@ -58,15 +59,7 @@ _KEY_RE = re.compile(r"^[A-Za-z0-9_]+$")
 _META = ("seed", "success", "info")
 
 
-def _json_default(obj: Any) -> Any:
-    """Let numpy scalars and arrays into the episode info (they usually come straight from the env)."""
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
+_json_default = json_default
 
 
 def _jsonable(d: Mapping[str, Any], what: str) -> dict[str, Any]:
