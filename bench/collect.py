@@ -13,7 +13,7 @@ and image size:
 3. logged   the same loop writing the bag and appending to the zarr store (alternating with 2, same env,
             both in a child process with the workers' thread settings);
 4. collect  `pipeline.collect.collect` end to end with `--workers` processes: worker start-up, expert, renders,
-            bags and zarr all included.
+            bags and zarr all included (also printed: the rate once every worker has started).
 
 Printed: control steps per second of each, the logging overhead logged/loop (target <= 1.15x) and, last, the
 throughput ratio collect/plain (target >= 4x on 2 cores). The machine is shared: the load average is printed
@@ -120,13 +120,20 @@ def _pair_ratio(num: list[float], den: list[float]) -> float:
     return statistics.median(a / b for a, b in zip(num, den))
 
 
-def bench_collect(task: str, cfg: EnvConfig, seeds: list[int], workers: int, work: Path) -> tuple[float, int, float]:
-    """(control steps/s, steps, seconds) of a whole `collect` run, worker start-up included."""
+def bench_collect(task: str, cfg: EnvConfig, seeds: list[int], workers: int, work: Path) -> dict:
+    """A whole `collect` run, worker start-up included: steps, seconds, and the steady-state rate after every
+    worker has committed its first episode (what a long collection approaches; None if too few episodes)."""
+    commits = []  # (time, n_steps) per committed episode
     start = time.perf_counter()
-    store = collect(work / "collect", [task], seeds, cfg.to_dict(), workers=workers)
+    store = collect(work / "collect", [task], seeds, cfg.to_dict(), workers=workers,
+                    on_episode=lambda info: commits.append((time.perf_counter(), info["n_steps"])))
     dt = time.perf_counter() - start
     assert store.n_episodes == len(seeds) and store.verify(work / "collect" / "bags") == []
-    return store.n_steps / dt, store.n_steps, dt
+    k = max(workers, 1)  # the first k commits each carry one worker's start-up
+    steady = None
+    if len(commits) > k:
+        steady = sum(n for _, n in commits[k:]) / (commits[-1][0] - commits[k - 1][0])
+    return {"rate": store.n_steps / dt, "steps": store.n_steps, "seconds": dt, "steady": steady}
 
 
 def main() -> None:
@@ -157,9 +164,13 @@ def main() -> None:
               f"{loop:7.1f} steps/s  ({1e3 * statistics.median(o['loop_cpu']):.1f} ms CPU/step)")
         print(f"logged   the same + bag + zarr append, 1 process                        {logged:7.1f} steps/s  "
               f"({1e3 * statistics.median(o['logged_cpu']):.1f} ms CPU/step)", flush=True)
-        rate, steps, dt = bench_collect(task, cfg, train_seeds(args.episodes), args.workers, work)
-        print(f"collect  {args.episodes} episodes, {args.workers} workers, end to end, {steps} steps in {dt:.1f} s"
-              f"    {rate:7.1f} steps/s")
+        c = bench_collect(task, cfg, train_seeds(args.episodes), args.workers, work)
+        rate = c["rate"]
+        print(f"collect  {args.episodes} episodes, {args.workers} workers, end to end, {c['steps']} steps in "
+              f"{c['seconds']:.1f} s {rate:7.1f} steps/s")
+        if c["steady"]:
+            print(f"         after each worker's first episode (start-up excluded)              "
+                  f"{c['steady']:7.1f} steps/s")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(f"load average after: {os.getloadavg()[0]:.1f}")
