@@ -14,6 +14,9 @@ on, read off the layout at its first press with the two blocks exchanged back.
 Evidence interval: from the start until the arm arrives over red for the last move. The original layout is in
 view until move 1; after that, the motions of moves 1 and 2 (blue moving, the arm coming back from the pad blue
 was put on) still tell which moves are done, until the arm is over red again.
+
+Every move puts its block at a pose drawn like the start poses (±1 cm, ±0.2 rad): otherwise a block the robot
+has placed would sit exactly on its pad's centre, and "both blocks centred" would tell three moves from one.
 """
 from __future__ import annotations
 
@@ -27,6 +30,9 @@ BUTTON = (-0.15, 0.0)
 JITTER = 0.01  # m, block position noise on its pad (modest, as RMBench)
 HALF = 0.02  # block half-size (m)
 RED, BLUE = (0.85, 0.15, 0.1, 1), (0.15, 0.3, 0.85, 1)
+# steps the arm hovers after each move before the next one (or the press): long enough that the decision after
+# the last move is always outside the local window, so the last pause is never longer than the others
+PAUSE = 32
 # start layouts: (red's pad, blue's pad); the free pad is the remaining one
 LAYOUTS = tuple((r, b) for r in range(len(PADS)) for b in range(len(PADS)) if r != b)
 
@@ -60,7 +66,11 @@ class SwapBlocks(MemoryTaskEnv):
         layout = int(rng.integers(len(LAYOUTS)))
         return {"layout": layout, "red_pad": LAYOUTS[layout][0], "blue_pad": LAYOUTS[layout][1],
                 "free_pad": 3 - sum(LAYOUTS[layout]), "jitter": rng.uniform(-JITTER, JITTER, 4).tolist(),
-                "yaw": rng.uniform(-0.2, 0.2, 2).tolist()}
+                "yaw": rng.uniform(-0.2, 0.2, 2).tolist(),
+                # where on the pad, and at what yaw, each of the three moves puts its block: drawn like the start
+                # poses, so that a block the robot has placed looks no different from one that has not moved
+                "place_jitter": rng.uniform(-JITTER, JITTER, (3, 2)).tolist(),
+                "place_yaw": rng.uniform(-0.2, 0.2, 3).tolist()}
 
     def place_variant(self):
         v = self.variant
@@ -69,7 +79,8 @@ class SwapBlocks(MemoryTaskEnv):
         self.stage_steps = []
         self.stacked = False
         self.press_layout = None  # the layout when the button was first pressed
-        self.last_move_over = None  # the step the arm arrived over red for the last move (evidence end)
+        self.first_mover = None  # the block moved first (onto the free pad)
+        self.last_move_over = None  # the step the arm arrived over the first mover again (evidence end)
 
     def pad_of(self, block) -> int | None:
         for i in range(len(PADS)):
@@ -96,12 +107,23 @@ class SwapBlocks(MemoryTaskEnv):
         presses = self.presses("button")
         if presses and self.press_layout is None:
             self.press_layout = (red, blue)
-        if self.stage == 0 and red == v["free_pad"] and blue == v["blue_pad"]:
-            self._advance()
-        elif self.stage == 1 and red == v["free_pad"] and blue == v["red_pad"]:
-            self._advance()
+        if self.stage == 0:
+            # either block may go first (the expert moves red first); the stages then follow the first mover
+            if red == v["free_pad"] and blue == v["blue_pad"]:
+                self.first_mover = "red"
+                self._advance()
+            elif blue == v["free_pad"] and red == v["red_pad"]:
+                self.first_mover = "blue"
+                self._advance()
+        elif self.stage == 1:
+            first_pad = {"red": red, "blue": blue}
+            start = {"red": v["red_pad"], "blue": v["blue_pad"]}
+            other = "blue" if self.first_mover == "red" else "red"
+            if first_pad[self.first_mover] == v["free_pad"] and first_pad[other] == start[self.first_mover]:
+                self._advance()
         elif self.stage == 2:
-            if self.last_move_over is None and np.linalg.norm(self.eef_pos()[:2] - self.body_pos("red")[:2]) < 0.02:
+            over = np.linalg.norm(self.eef_pos()[:2] - self.body_pos(self.first_mover)[:2]) < 0.02
+            if self.last_move_over is None and over:
                 self.last_move_over = self.step_count
             if red == v["blue_pad"] and blue == v["red_pad"]:
                 self._advance()
@@ -132,19 +154,25 @@ class SwapBlocks(MemoryTaskEnv):
         return {"memory_variable": self.memory_variable, "value": self.variant["layout"],
                 "chance": 1.0 / self.n_choices, "evidence": [0, ev_end], "decision_step": decision}
 
-    def _move(self, c, block, pad):
+    def _move(self, c, k, block, pad):
+        """Move k (0-2): `block` onto `pad`, at the pose drawn for this move."""
+        v = self.variant
         yield from ex.pick(c, self.body_pos(block)[:2], HALF, block_yaw(self.body_quat_xyzw(block)))
-        yield from ex.place(c, PADS[pad], HALF, surface=0.004)
+        yield from ex.place(c, np.array(PADS[pad]) + v["place_jitter"][k], HALF, surface=0.004, yaw=v["place_yaw"][k])
 
     def expert(self):
         v = self.variant
         c = ex.Cursor(self)
-        yield from self._move(c, "red", v["free_pad"])
-        yield from self._move(c, "blue", v["red_pad"])
-        yield from self._move(c, "red", v["blue_pad"])
-        # The decision (press, or move on) must come after the evidence has left the local window (DESIGN.md
-        # §3): hover above the last pad until it has.
-        yield from ex.hold(c, max(0, min_gap_steps() - (self.step_count - self.last_move_over)))
+        # Every move ends with the same pause above the pad it filled: after the last one, the pause is where the
+        # robot decides (press, or move on), so a pause after the last move only would give the answer away.
+        yield from self._move(c, 0, "red", v["free_pad"])
+        yield from ex.hold(c, PAUSE)
+        yield from self._move(c, 1, "blue", v["red_pad"])
+        yield from ex.hold(c, PAUSE)
+        yield from self._move(c, 2, "red", v["blue_pad"])
+        # The decision must come after the evidence has left the local window (DESIGN.md §3): the pause is long
+        # enough for that (the hold would only stretch it if a move were unusually quick; not seen in 100 seeds).
+        yield from ex.hold(c, max(PAUSE, min_gap_steps() - (self.step_count - self.last_move_over)))
         self.events.append((self.step_count, "decision"))
         top, _ = self.button_zone("button")
         yield from ex.press(c, top)
