@@ -289,6 +289,7 @@ class MemoryTaskEnv(ManipulationEnv):
         self.variant = self.sample_variant(self.ep_rng)
         self.step_count = 0
         self.stage = 0
+        self.stage_steps: list[int] = []  # step at which each stage was completed
         self.events = []
         self._press_armed = {n: True for n in self.fixtures if n.startswith("button")}
         self.reset()
@@ -312,6 +313,11 @@ class MemoryTaskEnv(ManipulationEnv):
 
     def on_step(self) -> None:
         """task hook (optional): per-step scene logic such as hiding a cue at a given step."""
+
+    def advance_stage(self) -> None:
+        """Mark the current stage complete now (for SSR and the evidence/decision bookkeeping)."""
+        self.stage += 1
+        self.stage_steps.append(self.step_count)
 
     # --- state access (privileged) -------------------------------------------------------------------------
     def proprio(self) -> dict[str, np.ndarray]:

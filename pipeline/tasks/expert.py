@@ -31,6 +31,13 @@ def _rotvec(r: np.ndarray) -> np.ndarray:
     return axis * angle
 
 
+def block_yaw(quat_xyzw) -> float:
+    """Yaw of a cube about z, folded onto its 90° symmetry: the grasp yaw in [-pi/4, pi/4)."""
+    x, y, z, w = quat_xyzw
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+
 def _rot_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

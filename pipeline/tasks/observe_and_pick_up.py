@@ -15,7 +15,6 @@ import numpy as np
 
 from pipeline.tasks import expert as ex
 from pipeline.tasks.base import TABLE_TOP_Z, MemoryTaskEnv, Outcome, min_gap_steps
-from pipeline.tasks.swap_blocks import block_yaw
 
 COLOURS = {"red": (0.85, 0.15, 0.1, 1), "green": (0.15, 0.7, 0.2, 1), "blue": (0.15, 0.3, 0.85, 1)}
 COLOUR_NAMES = tuple(COLOURS)
@@ -65,7 +64,6 @@ class ObserveAndPickUp(MemoryTaskEnv):
         self.rest_z = None
         self.moved_early = False
         self.first_lifted = None  # slot of the first candidate lifted (the choice)
-        self.stage_steps = []
 
     def on_step(self):
         if self.cue_off_step is None:
@@ -85,16 +83,13 @@ class ObserveAndPickUp(MemoryTaskEnv):
                     break
         target = f"cand{self.variant['target_slot']}"
         if self.stage == 0 and self.cue_off_step is not None and not self.moved_early:
-            self._advance()
+            self.advance_stage()
         elif self.stage == 1 and self.block_grasped(target):
-            self._advance()
+            self.advance_stage()
         elif (self.stage == 2 and self.block_grasped(target)
               and self.body_pos(target)[2] > self.rest_z[self.variant["target_slot"]] + LIFT):
-            self._advance()
+            self.advance_stage()
 
-    def _advance(self):
-        self.stage += 1
-        self.stage_steps.append(self.step_count)
 
     def outcome(self):
         v = self.variant
@@ -117,6 +112,6 @@ class ObserveAndPickUp(MemoryTaskEnv):
         yield from ex.hold(c, max(0, min_gap_steps() - (self.step_count - CUE_STEPS)))
         self.events.append((self.step_count, "decision"))
         name = f"cand{self.variant['target_slot']}"
-        yield from ex.pick(c, self.body_pos(name)[:2], HALF, block_yaw(self.body_quat_xyzw(name)))
+        yield from ex.pick(c, self.body_pos(name)[:2], HALF, ex.block_yaw(self.body_quat_xyzw(name)))
         yield from ex.move(c, [c.pos[0], c.pos[1], TABLE_TOP_Z + 0.2], speed=ex.SLOW)
         yield from ex.hold(c, 10)

@@ -38,7 +38,6 @@ class PutBackBlock(MemoryTaskEnv):
     def place_variant(self):
         v = self.variant
         self.set_block_pose("block", np.array(MATS[v["start_mat"]]) + v["jitter"], v["yaw"])
-        self.stage_steps = []
 
     def mat_under_block(self) -> int | None:
         for i in range(len(MATS)):
@@ -48,15 +47,12 @@ class PutBackBlock(MemoryTaskEnv):
 
     def update_stage(self):
         if self.stage == 0 and self.block_on("block", "centre"):
-            self._advance()
+            self.advance_stage()
         elif self.stage == 1 and self.presses("button"):
-            self._advance()
+            self.advance_stage()
         elif self.stage == 2 and self.mat_under_block() == self.variant["start_mat"] and not self.block_grasped("block"):
-            self._advance()
+            self.advance_stage()
 
-    def _advance(self):
-        self.stage += 1
-        self.stage_steps.append(self.step_count)
 
     def outcome(self):
         choice = self.mat_under_block() if self.stage >= 2 else None

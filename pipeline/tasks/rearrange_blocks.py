@@ -18,7 +18,6 @@ import numpy as np
 
 from pipeline.tasks import expert as ex
 from pipeline.tasks.base import MemoryTaskEnv, Outcome, min_gap_steps
-from pipeline.tasks.swap_blocks import block_yaw
 
 MATS = ((0.06, -0.15), (0.06, 0.15))
 MIDDLE = (0.06, 0.0)
@@ -59,7 +58,6 @@ class RearrangeBlocks(MemoryTaskEnv):
         v = self.variant
         self.set_block_pose("first", np.array(MATS[v["first_mat"]]) + v["jitter"][:2], v["yaw"][0])
         self.set_block_pose("moved", np.array(MIDDLE) + v["jitter"][2:], v["yaw"][1])
-        self.stage_steps = []
         self.over_button = None  # the step the arm arrived over the button after the first move (evidence end)
 
     @property
@@ -69,20 +67,17 @@ class RearrangeBlocks(MemoryTaskEnv):
     def update_stage(self):
         v = self.variant
         if self.stage == 0 and self.block_on("moved", f"mat{self.empty_mat}") and self.block_on("first", f"mat{v['first_mat']}"):
-            self._advance()
+            self.advance_stage()
         elif self.stage == 1:
             centre, radius = self.button_zone("button")
             if self.over_button is None and np.linalg.norm(self.eef_pos()[:2] - centre[:2]) < radius:
                 self.over_button = self.step_count
             if any(t >= self.stage_steps[0] for t in self.presses("button")):  # a press before the move is no use
-                self._advance()
+                self.advance_stage()
         elif (self.stage == 2 and self.block_on("first", "middle") and self.block_on("moved", f"mat{self.empty_mat}")
               and not self.gripper_closed()):
-            self._advance()
+            self.advance_stage()
 
-    def _advance(self):
-        self.stage += 1
-        self.stage_steps.append(self.step_count)
 
     def outcome(self):
         v = self.variant
@@ -109,7 +104,7 @@ class RearrangeBlocks(MemoryTaskEnv):
     def expert(self):
         v = self.variant
         c = ex.Cursor(self)
-        yield from ex.pick(c, self.body_pos("moved")[:2], HALF, block_yaw(self.body_quat_xyzw("moved")))
+        yield from ex.pick(c, self.body_pos("moved")[:2], HALF, ex.block_yaw(self.body_quat_xyzw("moved")))
         yield from ex.place(c, np.array(MATS[self.empty_mat]) + v["place_jitter"][0], HALF, surface=0.004,
                             yaw=v["place_yaw"][0])
         top, _ = self.button_zone("button")
@@ -120,6 +115,6 @@ class RearrangeBlocks(MemoryTaskEnv):
         yield from ex.hold(c, max(0, min_gap_steps() - (self.step_count - self.over_button)))
         self.events.append((self.step_count, "decision"))
         first = self.body_pos("first")
-        yield from ex.pick(c, first[:2], HALF, block_yaw(self.body_quat_xyzw("first")))
+        yield from ex.pick(c, first[:2], HALF, ex.block_yaw(self.body_quat_xyzw("first")))
         yield from ex.place(c, np.array(MIDDLE) + v["place_jitter"][1], HALF, surface=0.004, yaw=v["place_yaw"][1])
         yield from ex.home(c, self)

@@ -37,13 +37,6 @@ PAUSE = 32
 LAYOUTS = tuple((r, b) for r in range(len(PADS)) for b in range(len(PADS)) if r != b)
 
 
-def block_yaw(quat_xyzw) -> float:
-    """Yaw of a cube about z, folded onto its 90° symmetry: the grasp yaw in [-pi/4, pi/4)."""
-    x, y, z, w = quat_xyzw
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return float((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)
-
-
 class SwapBlocks(MemoryTaskEnv):
     name = "swap_blocks"
     instruction = "Swap the red and blue blocks using the free pad, then press the button."
@@ -76,7 +69,6 @@ class SwapBlocks(MemoryTaskEnv):
         v = self.variant
         self.set_block_pose("red", np.array(PADS[v["red_pad"]]) + v["jitter"][:2], v["yaw"][0])
         self.set_block_pose("blue", np.array(PADS[v["blue_pad"]]) + v["jitter"][2:], v["yaw"][1])
-        self.stage_steps = []
         self.stacked = False
         self.press_layout = None  # the layout when the button was first pressed
         self.first_mover = None  # the block moved first (onto the free pad)
@@ -111,28 +103,25 @@ class SwapBlocks(MemoryTaskEnv):
             # either block may go first (the expert moves red first); the stages then follow the first mover
             if red == v["free_pad"] and blue == v["blue_pad"]:
                 self.first_mover = "red"
-                self._advance()
+                self.advance_stage()
             elif blue == v["free_pad"] and red == v["red_pad"]:
                 self.first_mover = "blue"
-                self._advance()
+                self.advance_stage()
         elif self.stage == 1:
             first_pad = {"red": red, "blue": blue}
             start = {"red": v["red_pad"], "blue": v["blue_pad"]}
             other = "blue" if self.first_mover == "red" else "red"
             if first_pad[self.first_mover] == v["free_pad"] and first_pad[other] == start[self.first_mover]:
-                self._advance()
+                self.advance_stage()
         elif self.stage == 2:
             over = np.linalg.norm(self.eef_pos()[:2] - self.body_pos(self.first_mover)[:2]) < 0.02
             if self.last_move_over is None and over:
                 self.last_move_over = self.step_count
             if red == v["blue_pad"] and blue == v["red_pad"]:
-                self._advance()
+                self.advance_stage()
         elif self.stage == 3 and any(t >= self.stage_steps[2] for t in presses):
-            self._advance()
+            self.advance_stage()
 
-    def _advance(self):
-        self.stage += 1
-        self.stage_steps.append(self.step_count)
 
     def outcome(self):
         v = self.variant
@@ -157,7 +146,7 @@ class SwapBlocks(MemoryTaskEnv):
     def _move(self, c, k, block, pad):
         """Move k (0-2): `block` onto `pad`, at the pose drawn for this move."""
         v = self.variant
-        yield from ex.pick(c, self.body_pos(block)[:2], HALF, block_yaw(self.body_quat_xyzw(block)))
+        yield from ex.pick(c, self.body_pos(block)[:2], HALF, ex.block_yaw(self.body_quat_xyzw(block)))
         yield from ex.place(c, np.array(PADS[pad]) + v["place_jitter"][k], HALF, surface=0.004, yaw=v["place_yaw"][k])
 
     def expert(self):
