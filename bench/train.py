@@ -73,6 +73,25 @@ def stream_speed(preset, segments=None):
             1e3 * statistics.median(skip[tail]))
 
 
+@torch.no_grad()
+def recompute_speed(preset, chunks=3):
+    """ms per chunk without a KV cache: every chunk re-encodes the whole local window of W real frames from
+    scratch (a fresh policy observes them all), then predicts; what the sliding-window cache saves."""
+    m = WorldActionModel(preset.model).eval()
+    c = preset.model.backbone
+    frame = torch.randn(1, c.cameras, c.latent_channels, c.latent_size, c.latent_size)
+    act = torch.zeros(1, c.actions_per_segment, c.action_dim)
+    times = []
+    for _ in range(chunks):
+        t = time.perf_counter()
+        policy = m.stream("put the block back where it started", batch=1)
+        for i in range(c.window):
+            policy.observe(frame, None if i == 0 else act)
+        policy.predict()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", nargs="*", default=["debug", "default"])
@@ -86,6 +105,7 @@ def main():
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average "
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, {args.frames}-frame episodes")
+    results = {}
     for name in args.preset:
         for variant in args.variant:
             v = None if variant in (None, "None", "own") else variant
@@ -103,7 +123,18 @@ def main():
                 fl = p.model.flow
                 line += (f"; stream: observe {o:.1f} ms, predict ({fl.steps_video}+{fl.steps_action} steps) "
                          f"{pr:.1f} ms, predict skip_video {sk:.1f} ms")
+                results[(name, v)] = (ct, o + pr)
+            else:
+                results[(name, v)] = (ct, None)
             print(line, flush=True)
+    for name in args.preset:  # ratios last, each measured in this run
+        mem, base = results.get((name, None)), results.get((name, "lingbot-va"))
+        if mem and base:
+            print(f"ratio {name}: DiM-WAM / LingBot-VA CPU-s per training step: {mem[0] / base[0]:.2f}x (target <= 1.3x)")
+        if mem and mem[1] is not None:
+            full = recompute_speed(get_preset(name))
+            print(f"ratio {name}: streaming with KV cache vs recomputing the {get_preset(name).model.backbone.window}-frame "
+                  f"window each chunk: {full:.0f} ms / {mem[1]:.0f} ms = {full / mem[1]:.1f}x (target >= 5x)")
 
 
 if __name__ == "__main__":
