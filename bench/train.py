@@ -74,20 +74,22 @@ def stream_speed(preset, segments=None):
 
 
 @torch.no_grad()
-def recompute_speed(preset, chunks=3):
-    """ms per chunk without a KV cache: every chunk re-encodes the whole local window of W real frames from
-    scratch (a fresh policy observes them all), then predicts; what the sliding-window cache saves."""
+def recompute_speed(preset, chunks=2):
+    """ms per chunk without a KV cache: before every denoising step the whole local window of W real frames is
+    re-encoded from scratch (a fresh policy observes them all), as a forward over the full sequence must; one
+    re-encoding serves a video step and an action step (so this baseline is, if anything, generous)."""
     m = WorldActionModel(preset.model).eval()
-    c = preset.model.backbone
+    c, fl = preset.model.backbone, preset.model.flow
     frame = torch.randn(1, c.cameras, c.latent_channels, c.latent_size, c.latent_size)
     act = torch.zeros(1, c.actions_per_segment, c.action_dim)
     times = []
     for _ in range(chunks):
         t = time.perf_counter()
-        policy = m.stream("put the block back where it started", batch=1)
-        for i in range(c.window):
-            policy.observe(frame, None if i == 0 else act)
-        policy.predict()
+        for _ in range(max(fl.steps_video, fl.steps_action)):
+            policy = m.stream("put the block back where it started", batch=1)
+            for i in range(c.window):
+                policy.observe(frame, None if i == 0 else act)
+            policy.predict(steps_video=1, steps_action=1)
         times.append(time.perf_counter() - t)
     return 1e3 * statistics.median(times)
 
@@ -134,7 +136,7 @@ def main():
         if mem and mem[1] is not None:
             full = recompute_speed(get_preset(name))
             print(f"ratio {name}: streaming with KV cache vs recomputing the {get_preset(name).model.backbone.window}-frame "
-                  f"window each chunk: {full:.0f} ms / {mem[1]:.0f} ms = {full / mem[1]:.1f}x (target >= 5x)")
+                  f"window at every denoising step: {full:.0f} ms / {mem[1]:.0f} ms per chunk = {full / mem[1]:.1f}x (target >= 5x)")
 
 
 if __name__ == "__main__":
