@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from pipeline.errors import DimwamError
+from pipeline.lock import LOCK_NAME, exclusive
 from pipeline.store import EpisodeStore
 from pipeline.workers import run_jobs
 
@@ -88,8 +89,6 @@ def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool) -> 
                 raise DimwamError(f"--resume: {store_path} holds tasks {a.get('tasks')} with env config "
                                   f"{a.get('env_config')}, not {tasks} with {env_config}; use another --out")
             return store
-        if out.exists() and any(out.iterdir()) and not resume:
-            raise DimwamError(f"{out} exists and is not empty; pass --resume to continue it or choose another --out")
         (out / BAGS_NAME).mkdir(parents=True, exist_ok=True)
         probe = out / ".write_test"
         probe.write_bytes(b"0" * 1024)
@@ -121,13 +120,17 @@ def collect(out: Path, tasks: list[str], seeds: list[int], env_config: dict, wor
             resume: bool = False, on_episode: Callable[[dict], None] | None = None) -> EpisodeStore:
     """Collect every (task, seed) into `out/`; returns the store. `on_episode(info)` runs after each commit."""
     check_rendering()
-    store = open_output(Path(out), tasks, env_config, resume)
-    jobs = plan_jobs(store, Path(out), tasks, seeds, env_config)
-    for _, rec in _results(jobs, workers):
-        info = dict(rec.info, bag=Path(rec.bag).name)
-        store.append_episode(rec.steps, rec.frames, info)
-        if on_episode is not None:
-            on_episode(info)
+    out = Path(out)
+    if not resume and out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()):
+        raise DimwamError(f"{out} exists and is not empty; pass --resume to continue it or choose another --out")
+    with exclusive(out):
+        store = open_output(Path(out), tasks, env_config, resume)
+        jobs = plan_jobs(store, Path(out), tasks, seeds, env_config)
+        for _, rec in _results(jobs, workers):
+            info = dict(rec.info, bag=Path(rec.bag).name)
+            store.append_episode(rec.steps, rec.frames, info)
+            if on_episode is not None:
+                on_episode(info)
     return store
 
 

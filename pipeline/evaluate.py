@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from pipeline.errors import DimwamError
+from pipeline.lock import exclusive
 from pipeline.seeds import is_eval_seed
 from pipeline.workers import run_jobs
 
@@ -111,31 +112,32 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
     `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own."""
     check_max_steps(max_steps)
     out.mkdir(parents=True, exist_ok=True)
-    log = out / ROLLOUTS
-    done = [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
-    have = {(o["model"], o["task"], o["seed"]) for o in done}
-    jobs = []
-    for ckpt, name in zip(ckpts, names):
-        for task in tasks:
-            for seed in seeds:
-                if (name, task, seed) in have:
-                    continue
-                bag = out / "bags" / name / f"{task}_{seed:07d}" if write_bags else None
-                if bag is not None:
-                    bag.parent.mkdir(parents=True, exist_ok=True)
-                    for stale in (bag, bag.with_name(bag.name + ".partial")):
-                        if stale.exists():
-                            shutil.rmtree(stale)
-                jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
-                                                           str(bag) if bag else None, steps_video, steps_action, skip_video,
-                                                           max_steps, str(Path(encoder).resolve()) if encoder else None)))
-    with open(log, "a") as f:
-        for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
-            f.write(json.dumps(info) + "\n")
-            f.flush()
-            done.append(info)
-            if on_rollout is not None:
-                on_rollout(info)
+    with exclusive(out):
+        log = out / ROLLOUTS
+        done = [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
+        have = {(o["model"], o["task"], o["seed"]) for o in done}
+        jobs = []
+        for ckpt, name in zip(ckpts, names):
+            for task in tasks:
+                for seed in seeds:
+                    if (name, task, seed) in have:
+                        continue
+                    bag = out / "bags" / name / f"{task}_{seed:07d}" if write_bags else None
+                    if bag is not None:
+                        bag.parent.mkdir(parents=True, exist_ok=True)
+                        for stale in (bag, bag.with_name(bag.name + ".partial")):
+                            if stale.exists():
+                                shutil.rmtree(stale)
+                    jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
+                                                               str(bag) if bag else None, steps_video, steps_action, skip_video,
+                                                               max_steps, str(Path(encoder).resolve()) if encoder else None)))
+        with open(log, "a") as f:
+            for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
+                f.write(json.dumps(info) + "\n")
+                f.flush()
+                done.append(info)
+                if on_rollout is not None:
+                    on_rollout(info)
     return done
 
 
