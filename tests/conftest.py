@@ -60,3 +60,14 @@ def collected_copy(collected, tmp_path) -> Path:
     dst = tmp_path / "copy"
     shutil.copytree(collected, dst)
     return dst
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny tensors: torch threads only add contention on the shared 2-core machine."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -9,12 +9,7 @@ from dimwam.backbone import (
 from dimwam.flow import FlowConfig, add_noise, euler_sample, sample_sigma, shift_sigma, sigma_schedule, velocity_target
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core machine
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 CFG = BackboneConfig(d_model=32, layers=2, heads=2, ffn_mult=2, latent_channels=4, latent_size=8, cameras=2,
