@@ -65,17 +65,12 @@ def collect_one(job: CollectJob, cache: dict):
 
 def store_attrs(tasks: list[str], env_config: dict) -> dict:
     from pipeline.tasks import task_class
+    from pipeline.tasks.base import ACTION_LABELS
 
     return {"tasks": tasks, "env_config": env_config, "cameras": list(env_config["cameras"]),
             "fps": env_config["control_freq"], "frame_stride": env_config["frame_stride"],
-            "image_size": env_config["image_size"], "action_labels": list(_action_labels()),
+            "image_size": env_config["image_size"], "action_labels": list(ACTION_LABELS),
             "instructions": {t: task_class(t).instruction for t in tasks}}
-
-
-def _action_labels():
-    from pipeline.tasks.base import ACTION_LABELS
-
-    return ACTION_LABELS
 
 
 def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool) -> EpisodeStore:

@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pipeline.bag import BagWriter, image_topic
+from pipeline.bag import BagWriter
 from pipeline.tasks.base import ACTION_LABELS, JOINT_NAMES, MemoryTaskEnv
 from pipeline.tasks.expert import JointExpert
 
@@ -154,4 +154,4 @@ def replay_actions(env: MemoryTaskEnv, seed: int, actions: np.ndarray) -> Episod
     return run_episode(env, seed, ReplayDriver(actions), render=False, max_steps=len(actions))
 
 
-__all__ = ["EpisodeRecord", "ExpertDriver", "ReplayDriver", "run_episode", "replay_actions", "stamp_ns", "image_topic"]
+__all__ = ["EpisodeRecord", "ExpertDriver", "ReplayDriver", "run_episode", "replay_actions", "stamp_ns"]

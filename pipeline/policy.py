@@ -42,7 +42,7 @@ class PolicyDriver:
         self.executed: list[np.ndarray] = []
         self.decisions = 0
         self.last_extras = None
-        if env.config.frame_stride * 1 > self.J or self.J % env.config.frame_stride:
+        if self.J % env.config.frame_stride:
             raise ValueError(f"the model's {self.J} actions per segment are not a multiple of the env's frame stride")
 
     def act(self, t, proprio, frames, bag: BagWriter | None):

@@ -363,16 +363,6 @@ class MemoryTaskEnv(ManipulationEnv):
         d = np.linalg.norm(self.eef_pos() - self.body_pos(block))
         return bool(d < self.blocks[block].half * 1.8 and self.gripper_closed())
 
-    def block_stacked(self) -> bool:
-        names = list(self.blocks)
-        for a in names:
-            for b in names:
-                if a != b:
-                    pa, pb = self.body_pos(a), self.body_pos(b)
-                    if np.linalg.norm(pa[:2] - pb[:2]) < self.blocks[b].half * 1.5 and pa[2] > pb[2] + self.blocks[b].half:
-                        return True
-        return False
-
     # --- buttons ------------------------------------------------------------------------------------
     def button_zone(self, name) -> tuple[np.ndarray, float]:
         f = self.fixtures[name]
