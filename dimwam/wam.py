@@ -418,10 +418,12 @@ class StreamingPolicy:
 
     @torch.no_grad()
     def predict(self, steps_video: int | None = None, steps_action: int | None = None, skip_video: bool = False,
-                generator: torch.Generator | None = None):
+                generator: torch.Generator | None = None, noise_scale: float = 1.0):
         """Imagine frame i and denoise the next J actions (eq:wam_conditioned_prediction).
 
-        Noise is drawn from `generator` (CPU), video first, then actions, each time (also when skip_video).
+        Noise is drawn from `generator` (CPU), video first, then actions, each time (also when skip_video), and
+        multiplied by `noise_scale` (the sampling temperature: 1 samples the learned distribution, 0 integrates
+        from its centre, a deterministic chunk; the same draws are made whatever the scale).
         Returns (latents (B, V, C, h, w) or None when skip_video, raw actions (B, J, A), extras) with extras:
         "segment" i, "memory" the MemoryState M_i, "readout", "progress" (B, P) probabilities or None,
         "noise_video" and "noise_action".
@@ -432,8 +434,11 @@ class StreamingPolicy:
         dev, B = self.device, self.B
         steps_video = fl.steps_video if steps_video is None else steps_video
         steps_action = fl.steps_action if steps_action is None else steps_action
-        noise_v = torch.randn((B, c.cameras, c.latent_channels, c.latent_size, c.latent_size), generator=generator).to(dev)
-        noise_a = torch.randn((B, c.actions_per_segment, c.action_dim), generator=generator).to(dev)
+        if not noise_scale >= 0:
+            raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
+        noise_v = torch.randn((B, c.cameras, c.latent_channels, c.latent_size, c.latent_size), generator=generator)
+        noise_a = torch.randn((B, c.actions_per_segment, c.action_dim), generator=generator)
+        noise_v, noise_a = (noise_scale * noise_v).to(dev), (noise_scale * noise_a).to(dev)
         memory = self._memory(i)
         readout = memory[0] if memory is not None else None
         f = torch.full((B, 1), float(i), device=dev)

@@ -33,6 +33,7 @@ class ReplayJob:
     skip_video: bool
     max_steps: int | None = None  # cap on control steps; None: the task's horizon
     encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
+    noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
 
 
 def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
@@ -89,12 +90,12 @@ def replay_one(job: ReplayJob, cache: dict):
     env = cache["envs"][job.task]
     torch_threads()
     driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
-                          job.skip_video, seed=job.seed)
+                          job.skip_video, seed=job.seed, noise_scale=job.noise_scale)
     rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
                 compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
-                decisions=len(driver.compute_s), actions_per_decision=driver.J)
+                decisions=len(driver.compute_s), actions_per_decision=driver.J, noise_scale=job.noise_scale)
     return info
 
 
@@ -107,7 +108,7 @@ def torch_threads():
 def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
              steps_video=None, steps_action=None, skip_video=False, write_bags=True,
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
-             encoder: Path | None = None) -> list[dict]:
+             encoder: Path | None = None, noise_scale: float = 1.0) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
     `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own."""
     check_max_steps(max_steps)
@@ -130,7 +131,8 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                                 shutil.rmtree(stale)
                     jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
                                                                str(bag) if bag else None, steps_video, steps_action, skip_video,
-                                                               max_steps, str(Path(encoder).resolve()) if encoder else None)))
+                                                               max_steps, str(Path(encoder).resolve()) if encoder else None,
+                                                               noise_scale)))
         with open(log, "a") as f:
             for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
                 f.write(json.dumps(info) + "\n")

@@ -26,9 +26,10 @@ TOKENS_EVERY = 8  # decisions between /memory/tokens messages: tokens are K·N·
 
 class PolicyDriver:
     def __init__(self, model, encoder, instruction: str, steps_video=None, steps_action=None, skip_video=False,
-                 seed: int = 0, log_predictions: bool = True):
+                 seed: int = 0, log_predictions: bool = True, noise_scale: float = 1.0):
         self.model, self.encoder, self.instruction = model, encoder, instruction
         self.steps_video, self.steps_action, self.skip_video = steps_video, steps_action, skip_video
+        self.noise_scale = noise_scale
         self.J = model.cfg.backbone.actions_per_segment
         self.seed, self.log_predictions = seed, log_predictions
         self.compute_s: list[float] = []  # policy time per decision (bench/replay.py)
@@ -54,7 +55,8 @@ class PolicyDriver:
             z = self.encoder.encode(torch.from_numpy(obs))  # (1, V, C, h, w)
             done = torch.from_numpy(np.stack(self.executed)[None]).float() if self.executed else None
             self.stream.observe(z, done)
-            latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video, self.gen)
+            latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video, self.gen,
+                                                                self.noise_scale)
             self.compute_s.append(time.perf_counter() - t0)
             self.queue = list(actions[0].cpu().numpy().astype(np.float64))
             self.executed = []

@@ -18,6 +18,8 @@ def replay(
     steps_video: Optional[int] = typer.Option(None, "--steps-video", help="Euler steps for the imagined frame."),
     steps_action: Optional[int] = typer.Option(None, "--steps-action", help="Euler steps for the action chunk."),
     skip_video: bool = typer.Option(False, "--skip-video", help="Do not denoise the video at test time (Fast-WAM)."),
+    noise_scale: float = typer.Option(1.0, "--noise-scale", help="Sampling temperature: the initial noise of the "
+                                      "frame and the action chunk is multiplied by this (0: deterministic chunks)."),
     allow_other_task: bool = typer.Option(False, "--allow-other-task", help="Evaluate on tasks the checkpoint was not trained on."),
     encoder: Optional[Path] = typer.Option(None, "--encoder", help="Encoder dir, if it moved since training."),
     no_bags: bool = typer.Option(False, "--no-bags", help="Do not write rollout bags (faster)."),
@@ -44,6 +46,8 @@ def replay(
     if len(set(names)) != len(names):
         raise DimwamError("checkpoint directory names must differ: they name the models in the tables; rename one")
     check_max_steps(max_steps)
+    if not noise_scale >= 0:
+        raise DimwamError(f"--noise-scale must be >= 0 (1 samples the model, 0 is deterministic), got {noise_scale}")
     for c in ckpts:
         check_seeds(check_checkpoint(c, tasks, allow_other_task, encoder), seeds)
     bar = tqdm(total=len(ckpts) * len(tasks) * len(seeds), desc="replay", unit="rollout", dynamic_ncols=True)
@@ -56,7 +60,8 @@ def replay(
 
     try:
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
-                            write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder)
+                            write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,
+                            noise_scale=noise_scale)
     finally:
         bar.close()
     keep = [o for o in outcomes if o["model"] in names and o["task"] in tasks and o["seed"] in set(seeds)]

@@ -242,6 +242,7 @@ def test_checkpoint_from_a_newer_dimwam(run, cli, user_error, tmp_path):
 @pytest.mark.parametrize("extra, needle", [
     (("--episodes", "0"), "--episodes must be a positive number"),
     (("--max-steps", "0"), "--max-steps must be >= 1"),
+    (("--noise-scale", "-0.5"), "--noise-scale must be >= 0"),
     (("--seed", "-1"), "must be >= 0"),
 ])
 def test_bad_numbers(run, cli, user_error, tmp_path, extra, needle):

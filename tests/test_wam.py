@@ -219,6 +219,25 @@ def test_skip_video_equals_training_with_the_video_hidden_from_actions():
     assert torch.allclose(pa[:, 1:], torch.stack(A, 1), atol=1e-4)
 
 
+def test_noise_scale_scales_the_initial_noise_and_zero_is_deterministic():
+    """predict(noise_scale=s) integrates from s times the same draws; s = 0 gives one chunk whatever the seed."""
+    m = _model()
+    B = 2
+    frame = _frame(B, seed=4)
+    out = {}
+    for scale, seed in ((1.0, 0), (0.5, 0), (0.0, 0), (0.0, 7)):
+        p = m.stream(TEXT, batch=B)
+        p.observe(frame)
+        out[scale, seed] = p.predict(generator=torch.Generator().manual_seed(seed), noise_scale=scale)
+    assert torch.equal(out[0.5, 0][2]["noise_action"], 0.5 * out[1.0, 0][2]["noise_action"])
+    assert torch.equal(out[0.0, 0][1], out[0.0, 7][1]) and torch.equal(out[0.0, 0][0], out[0.0, 7][0])
+    assert not torch.allclose(out[1.0, 0][1], out[0.5, 0][1])
+    p = m.stream(TEXT, batch=B)
+    p.observe(frame)
+    with pytest.raises(ValueError, match="noise_scale"):
+        p.predict(noise_scale=-1.0)
+
+
 def test_memory_tokens_never_enter_the_kv_cache():
     m = _model()
     c = DEBUG.backbone
