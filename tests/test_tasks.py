@@ -6,8 +6,9 @@ added to the registry is covered without touching this file:
   `dimwam collect` recorded for seed 0 in a fresh worker env with cameras on (no state leaks across resets,
   rendering does not perturb the simulation), and rerunning a seed in the same process is bit for bit;
 - replaying the recorded actions open-loop from the seed reproduces success and the final simulator state;
-- the memory evidence ends more than one default local window (30 frames x stride 4 = 120 control steps)
-  before the decision point, so every episode tests memory;
+- the memory evidence ends more than one default local window before the decision point (30 frames x stride 4
+  = 120 control steps for M(1) tasks, twice that for M(n) tasks, which the model sees at input stride 2), so
+  every episode tests memory;
 - one instruction per task, the same for every value of the memory variable.
 
 The slow tier runs 100 seeds per task (>= 95% success, evidence outside the window in every episode).
@@ -23,11 +24,16 @@ from pipeline.collect import STORE_NAME
 from pipeline.episode import ExpertDriver, replay_actions, run_episode
 from pipeline.tasks import TASK_NAMES, make_task, task_class
 from pipeline.store import EpisodeStore
-from pipeline.tasks.base import DEFAULT_WINDOW, EnvConfig
+from pipeline.tasks.base import DEFAULT_WINDOW, TMC_STRIDE, EnvConfig
 
 FAST_SEEDS = (1, 0)  # seed 0 runs second, in an env that already ran seed 1; `collected` holds seed 0
 WINDOW_FRAMES, FRAME_STRIDE = 30, 4  # the default local window of the issue: 30 frames, one per 4 control steps
-WINDOW_STEPS = WINDOW_FRAMES * FRAME_STRIDE  # = 120
+WINDOW_STEPS = WINDOW_FRAMES * FRAME_STRIDE  # = 120 control steps at input stride 1
+
+
+def window_steps(name):
+    """The control steps the default window spans for this task: M(n) tasks are trained at input stride 2."""
+    return WINDOW_STEPS * {"M(1)": 1, "M(n)": 2}[task_class(name).tmc]
 
 
 def _expert(env, seed):
@@ -48,8 +54,15 @@ def runs(request):
 
 
 def test_window_defaults_are_the_issues():
-    """The gap test below is only meaningful if the library's defaults are the 30 x 4 of the issue."""
+    """The gap test below is only meaningful if the library's defaults are the 30 x 4 of the issue, and the
+    tasks' strides per memory category are the ones the model is trained at (the paper's 1 and 2)."""
+    from dimwam.config import DataConfig, get_preset
+
     assert DEFAULT_WINDOW == WINDOW_FRAMES and EnvConfig().frame_stride == FRAME_STRIDE
+    assert TMC_STRIDE == {"M(1)": 1, "M(n)": 2}
+    for preset in ("default", "paper"):
+        data: DataConfig = get_preset(preset).data
+        assert {tmc: data.stride(tmc) for tmc in TMC_STRIDE} == TMC_STRIDE, preset
 
 
 def test_expert_succeeds_without_cameras(runs):
@@ -71,8 +84,9 @@ def test_evidence_ends_outside_the_local_window(runs):
         decision = info["decision_step"]
         assert decision is not None, f"{runs.name} seed {seed}: no decision step in the metadata"
         assert 0 <= start < end <= decision < info["n_steps"], (start, end, decision, info["n_steps"])
-        assert decision - end > WINDOW_STEPS, f"{runs.name} seed {seed}: evidence [{start}, {end}) is within " \
-                                              f"{WINDOW_STEPS} steps of the decision at {decision}"
+        gap = window_steps(runs.name)
+        assert decision - end > gap, f"{runs.name} seed {seed}: evidence [{start}, {end}) is within " \
+                                     f"{gap} steps of the decision at {decision}"
 
 
 def test_same_seed_same_actions(runs):
@@ -157,4 +171,4 @@ def test_expert_100_seeds(name):
         gaps.append(info["decision_step"] - info["evidence"][1])
     env.close()
     assert wins >= 95, f"{name}: expert succeeded on {wins}/100 seeds"
-    assert min(gaps) > WINDOW_STEPS, f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"
+    assert min(gaps) > window_steps(name), f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"

@@ -417,8 +417,11 @@ RELEASE_HEIGHT = 0.05
 
 DEFAULT_WINDOW = 30  # frames in the model's local window (DESIGN.md §5: window 30)
 GAP_MARGIN = 8  # steps beyond the window, so that jitter in stage timing never brings the evidence back
+TMC_STRIDE = {"M(1)": 1, "M(n)": 2}  # the paper's input-frame subsampling per task-memory category (Sec. IV)
 
 
-def min_gap_steps(window: int = DEFAULT_WINDOW, frame_stride: int = 4) -> int:
-    """Control steps that must separate the end of the evidence from the decision point."""
-    return window * frame_stride + GAP_MARGIN
+def min_gap_steps(window: int = DEFAULT_WINDOW, frame_stride: int = 4, tmc: str = "M(1)") -> int:
+    """Control steps that must separate the end of the evidence from the decision point: the local window as the
+    model sees it (window frames, one every frame_stride x TMC_STRIDE[tmc] control steps) plus a margin. An M(n)
+    task is trained at stride 2, so its window spans twice the control steps of an M(1) task's."""
+    return window * frame_stride * TMC_STRIDE[tmc] + GAP_MARGIN
