@@ -35,6 +35,22 @@ from pipeline.errors import DimwamError
 CKPT_SCHEMA = 1
 
 
+def window_span(frames: int, segments: int, gen: torch.Generator) -> tuple[int, int]:
+    """(start, stop) of one training window of `segments` segments in an episode of `frames` frames.
+
+    The paper trains on whole episodes, every segment alike. A window of S segments drawn with its start uniform
+    in [0, F - S] would see the first and last segments of an episode S times less often than the middle ones
+    (segment 1, the first action chunk, in 2 of every F - S + 1 windows), and those are where the task starts
+    and where the memory decision is made. So the start is drawn uniform in [-(S - 1), F - 1], the window that
+    contains segment `start` of the episode's extension, and clamped into the episode: every segment is covered
+    with probability at least S / (F + S - 1), the middle ones exactly so, and the ones within S of an end (where
+    the clamped windows pile up) at most (2S - 1) / (F + S - 1) (tests/test_train.py).
+    """
+    u = int(torch.randint(-(segments - 1), max(1, frames), (1,), generator=gen))
+    start = min(max(0, u), max(0, frames - segments))
+    return start, min(frames, start + segments)
+
+
 def batch_windows(episodes: list[Episode], segments: int, n: int, gen: torch.Generator) -> dict:
     """`n` random training windows as a `WorldActionModel.loss` batch (rows padded to the longest prefix)."""
     from dimwam import wam as W
@@ -44,8 +60,7 @@ def batch_windows(episodes: list[Episode], segments: int, n: int, gen: torch.Gen
     for p in picks:
         e = episodes[p]
         F = e.latents.shape[0]
-        start = int(torch.randint(0, max(1, F - segments + 1), (1,), generator=gen))
-        rows.append((e, start, min(F, start + segments)))
+        rows.append((e, *window_span(F, segments, gen)))
     Fm = max(stop for _, _, stop in rows)
     J = episodes[0].actions.shape[0] // episodes[0].latents.shape[0]
     lat = torch.zeros(n, Fm, *episodes[0].latents.shape[1:])

@@ -151,3 +151,24 @@ def test_ddp_two_cpu_processes(encoded, tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     rows = [json.loads(x) for x in (ck / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and (ck / "weights.safetensors").exists()
+
+
+@pytest.mark.parametrize("frames, segments", [(80, 30), (31, 30), (12, 30)])
+def test_training_windows_cover_every_segment_alike(frames, segments):
+    """The paper trains whole episodes: no segment, the first action chunks and the final decision included,
+    may be seen much less often than the middle ones (a start uniform in [0, F - S] saw segment 1 in 2 of 51
+    windows at F = 80, the middle ones in 30). Every segment is covered at least S / (F + S - 1) of the time,
+    and none more than twice that."""
+    from pipeline.training import window_span
+
+    gen = torch.Generator().manual_seed(0)
+    cover = torch.zeros(frames)
+    n = 20000
+    for _ in range(n):
+        start, stop = window_span(frames, segments, gen)
+        assert 0 <= start < stop <= frames and stop - start == min(frames, segments)
+        cover[start:stop] += 1
+    p = cover / n
+    floor = min(1.0, segments / (frames + segments - 1))
+    assert p.min() >= 0.93 * floor, (p.min(), floor)
+    assert p.max() <= 2 * max(floor, p.min()), (p.max(), p.min())  # clamping favours the ends, at most 2x
