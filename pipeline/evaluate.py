@@ -35,6 +35,11 @@ class ReplayJob:
     encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
     noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
 
+    def sampling(self) -> dict:
+        """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree."""
+        return {"steps_video": self.steps_video, "steps_action": self.steps_action, "skip_video": self.skip_video,
+                "noise_scale": self.noise_scale}
+
 
 def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
     """Fail fast on a checkpoint that cannot be evaluated on `tasks`; returns its config."""
@@ -95,7 +100,7 @@ def replay_one(job: ReplayJob, cache: dict):
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
                 compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
-                decisions=len(driver.compute_s), actions_per_decision=driver.J, noise_scale=job.noise_scale)
+                decisions=len(driver.compute_s), actions_per_decision=driver.J, **job.sampling())
     return info
 
 
@@ -120,6 +125,9 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
         jobs = []
         for ckpt, name in zip(ckpts, names):
             for task in tasks:
+                job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, skip_video,
+                                max_steps, None, noise_scale)
+                check_same_run(done, job, out)
                 for seed in seeds:
                     if (name, task, seed) in have:
                         continue
@@ -141,6 +149,22 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                 if on_rollout is not None:
                     on_rollout(info)
     return done
+
+
+def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:
+    """Refuse to mix, under one model name and task in OUT, rollouts of another checkpoint or sampling setting
+    (resuming would silently keep the old ones). Settings missing from older logs count as the defaults."""
+    defaults = ReplayJob("", "", "", 0, None, None, None, False).sampling()
+    for o in done:
+        if o["model"] != job.model_name or o["task"] != job.task:
+            continue
+        if o.get("checkpoint") != job.ckpt:
+            raise DimwamError(f"{out} already holds {job.task} rollouts of model {job.model_name!r} from another "
+                              f"checkpoint ({o.get('checkpoint')}); use another --out or rename the checkpoint dir")
+        for key, value in job.sampling().items():
+            if o.get(key, defaults[key]) != value:
+                raise DimwamError(f"{out} already holds {job.task} rollouts of {job.model_name!r} with {key} = "
+                                  f"{o.get(key, defaults[key])}, not {value}; use another --out for another setting")
 
 
 def outcome_rows(outcomes: list[dict]) -> list[dict]:

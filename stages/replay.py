@@ -30,8 +30,11 @@ def replay(
 
     Reads: checkpoints (and their encoder). Writes: one rosbag2 per rollout under OUT/bags/<model>/ with the
     demonstration topics plus /prediction/*, /memory/*, /progress; OUT/rollouts.jsonl (raw outcomes, resumable);
-    OUT/results.md, results.csv, results.json (tables shaped like the paper's Tables II-IV).
+    OUT/results.md, results.csv, results.json (tables shaped like the paper's Tables II-IV), over every task
+    these model names have rollouts for in OUT: per-task checkpoints in same-named dirs (ckpt/TASK/dimwam)
+    replayed one task at a time into one OUT give the suite table.
     """
+    from pipeline.errors import DimwamError
     from pipeline.evaluate import check_checkpoint, check_max_steps, check_seeds, evaluate, outcome_rows
     from pipeline.results import write_results
     from pipeline.seeds import eval_seeds, rank_world
@@ -64,6 +67,8 @@ def replay(
                             noise_scale=noise_scale)
     finally:
         bar.close()
-    keep = [o for o in outcomes if o["model"] in names and o["task"] in tasks and o["seed"] in set(seeds)]
+    # the tables cover every task these model names were evaluated on in OUT (one replay per task builds a
+    # suite table, as the paper's Table II), on this run's seeds
+    keep = [o for o in outcomes if o["model"] in names and o["seed"] in set(seeds)]
     write_results(out, outcome_rows(keep))
     typer.echo((out / "results.md").read_text())

@@ -265,6 +265,26 @@ def test_other_task_is_refused_unless_allowed_and_a_moved_encoder_is_named(run, 
     assert (o["task"], o["n_steps"], o["bag"]) == ("press_button", 8, None)
 
 
+def test_one_out_builds_the_suite_table_and_refuses_mixed_runs(run, cli, user_error, tmp_path):
+    """Replays of same-named models on another task into one OUT extend its tables (paper Table II: tasks as
+    rows); a different checkpoint or sampling setting under a name already in OUT is refused, OUT untouched."""
+    out = tmp_path / "eval"
+    shutil.copytree(run.out, out)
+    proc = _replay(cli, run.mem, out, "--allow-other-task", "--max-steps", 8, "--no-bags", task="press_button")
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert {(r["model"], r["task"]) for r in rows} >= {(MEM, TASK), (MEM, "press_button")}
+    md = (out / "results.md").read_text()
+    assert f"| {TASK} |" in md and "| press_button |" in md
+    before = (out / "rollouts.jsonl").read_text()
+    other = run.root / "elsewhere" / MEM  # same name, another checkpoint
+    shutil.copytree(run.mem, other)
+    user_error(_replay(cli, other, out, "--max-steps", MAX_STEPS), "another checkpoint", "another --out")
+    user_error(_replay(cli, run.mem, out, "--max-steps", MAX_STEPS, "--noise-scale", "0.5"), "noise_scale = 1.0")
+    user_error(cli("replay", run.mem, other, "--task", TASK, "-n", 1, "--out", tmp_path / "o2"), "names must differ")
+    assert (out / "rollouts.jsonl").read_text() == before
+
+
 # --- analyze ---------------------------------------------------------------------------------------------
 
 def _png(path: Path) -> tuple:
