@@ -1,0 +1,73 @@
+"""How close closed-loop rollouts get to the first object, against the demonstrations (docs/results.md).
+
+    python bench/reach.py data/eval/suite/bags/dimwam data/pbb/bags [--first 10] [--object block]
+
+For every bag under each directory (rollouts from `dimwam replay`, or demonstrations from `dimwam collect`) it
+reads /tf and /action and prints, per rollout: the smallest end-effector-to-object distance and when it
+happened, the step the gripper was first commanded closed (action[7] > 0), how far the object was ever lifted,
+the mean end-effector speed (m/step) over the first 40 steps, and the mean largest joint-target change per
+step (rad) over the same steps: how fast the commanded targets move, forwards or back and forth, against
+how fast the hand actually travels. Then the means per directory. A policy that reaches and grasps like the demonstrations has a
+smallest distance near 0 and a close step near theirs.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+
+def trace(bag: Path, obj: str):
+    from pipeline.bag import BagReader, decode_array
+
+    eef, target, act = [], [], []
+    for topic, _, msg in BagReader(bag).messages(["/tf", "/action"]):
+        if topic == "/action":
+            act.append(decode_array(msg)[0])
+            continue
+        poses = {tr.child_frame_id: tr.transform.translation for tr in msg.transforms}
+        if "eef" in poses and obj in poses:
+            eef.append([poses["eef"].x, poses["eef"].y, poses["eef"].z])
+            target.append([poses[obj].x, poses[obj].y, poses[obj].z])
+    return np.array(eef), np.array(target), np.array(act)
+
+
+def measures(bag: Path, obj: str) -> dict:
+    eef, target, act = trace(bag, obj)
+    n = min(len(eef), len(target))
+    d = np.linalg.norm(eef[:n] - target[:n], axis=1)
+    closed = np.flatnonzero(act[:, 7] > 0)
+    k = min(40, n - 1)
+    return {"min_dist": float(d.min()), "at_step": int(d.argmin()),
+            "close_step": int(closed[0]) if closed.size else -1,
+            "lift": float(target[:n, 2].max() - target[0, 2]),
+            "speed": float(np.linalg.norm(np.diff(eef[:k + 1], axis=0), axis=1).mean()),
+            "dq_target": float(np.abs(np.diff(act[:k + 1, :7], axis=0)).max(1).mean())}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dirs", nargs="+", type=Path, help="directories holding bags (directly under them)")
+    ap.add_argument("--first", type=int, default=10, help="bags per directory, in name order")
+    ap.add_argument("--object", default="block", help="the /tf child frame of the first object to reach")
+    args = ap.parse_args()
+    from pipeline.bag import find_bags
+
+    cols = ("min_dist", "at_step", "close_step", "lift", "speed", "dq_target")
+    print(f"{'bag':<40} " + " ".join(f"{c:>10}" for c in cols))
+    for root in args.dirs:
+        rows = []
+        for bag in sorted(find_bags(root))[:args.first]:
+            m = measures(bag, args.object)
+            rows.append(m)
+            print(f"{str(bag.relative_to(root))[-40:]:<40} " + " ".join(f"{m[c]:>10.3f}" if isinstance(m[c], float)
+                                                                     else f"{m[c]:>10d}" for c in cols))
+        if rows:
+            mean = {c: np.mean([r[c] for r in rows]) for c in cols}
+            print(f"{'mean of ' + str(len(rows)) + ' in ' + str(root):<40} " + " ".join(f"{mean[c]:>10.3f}" for c in cols))
+        print()
+
+
+if __name__ == "__main__":
+    main()
