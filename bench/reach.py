@@ -66,6 +66,10 @@ def main():
         if rows:
             mean = {c: np.mean([r[c] for r in rows]) for c in cols}
             print(f"{'mean of ' + str(len(rows)) + ' in ' + str(root):<40} " + " ".join(f"{mean[c]:>10.3f}" for c in cols))
+            near = sum(r["min_dist"] < 0.04 for r in rows)
+            lifted = sum(r["lift"] >= 0.05 for r in rows)
+            print(f"  {root}: hand within 4 cm of the object in {near}/{len(rows)}, object lifted >= 5 cm in "
+                  f"{lifted}/{len(rows)}")
         print()
 
 
