@@ -35,6 +35,21 @@ from pipeline.errors import DimwamError
 CKPT_SCHEMA = 1
 
 
+def config_difference(then, now, path: str = "", limit: int = 2) -> str:
+    """The first `limit` differing entries of two nested config dicts, as "path: old -> new" (for messages)."""
+    diffs = []
+
+    def walk(a, b, p):
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in list(a) + [k for k in b if k not in a]:
+                walk(a.get(k), b.get(k), f"{p}.{k}" if p else k)
+        elif a != b:
+            diffs.append(f"{p}: {json.dumps(a)[:60]} -> {json.dumps(b)[:60]}")
+
+    walk(then, now, path)
+    return "; ".join(diffs[:limit]) + (f"; and {len(diffs) - limit} more" if len(diffs) > limit else "")
+
+
 def window_span(frames: int, segments: int, gen: torch.Generator) -> tuple[int, int]:
     """(start, stop) of one training window of `segments` segments in an episode of `frames` frames.
 
@@ -169,10 +184,12 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
     start, metrics = 0, []
     if resume and (out / "weights.safetensors").exists():
         cfg = read_checkpoint_config(out)
-        if cfg["preset"] != json.loads(json.dumps(config_to_dict(preset))) or cfg["run"]["encoder_id"] != run.encoder_id \
-                or sorted(cfg["run"]["datasets"]) != sorted(run.datasets):
-            raise DimwamError(f"--resume: {out} was trained with another preset, encoder or datasets; "
-                              "resume with the same options or train into a new --out")
+        then = {"preset": cfg["preset"], "encoder_id": cfg["run"]["encoder_id"], "datasets": sorted(cfg["run"]["datasets"])}
+        now = {"preset": json.loads(json.dumps(config_to_dict(preset))), "encoder_id": run.encoder_id,
+               "datasets": sorted(run.datasets)}
+        if then != now:
+            raise DimwamError(f"--resume: {out} was trained with other settings ({config_difference(then, now)}); "
+                              "resume with the same options (e.g. --preset, --memory) or train into a new --out")
         model.load_state_dict(load_file(str(out / "weights.safetensors")))
         state = torch.load(out / "state.pt", weights_only=False)
         opt.load_state_dict(state["optimizer"])

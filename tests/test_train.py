@@ -125,7 +125,8 @@ def test_train_bad_inputs(encoded, tmp_path):
     # --resume with another config
     ck = tmp_path / "ck"
     assert run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 1, "--memory", "none").returncode == 0
-    assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2, "--resume"), "--resume")
+    assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2, "--resume"), "--resume",
+                      "preset.model.memory: null ->", "--memory")
     # an existing non-empty --out without --resume; the checkpoint stays intact
     before = (ck / "weights.safetensors").read_bytes()
     assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2), "--resume")
