@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -126,7 +126,7 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
         for ckpt, name in zip(ckpts, names):
             for task in tasks:
                 job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, skip_video,
-                                max_steps, None, noise_scale)
+                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale)
                 check_same_run(done, job, out)
                 for seed in seeds:
                     if (name, task, seed) in have:
@@ -137,10 +137,7 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                         for stale in (bag, bag.with_name(bag.name + ".partial")):
                             if stale.exists():
                                 shutil.rmtree(stale)
-                    jobs.append(((name, task, seed), ReplayJob(str(ckpt.resolve()), name, task, seed,
-                                                               str(bag) if bag else None, steps_video, steps_action, skip_video,
-                                                               max_steps, str(Path(encoder).resolve()) if encoder else None,
-                                                               noise_scale)))
+                    jobs.append(((name, task, seed), replace(job, seed=seed, bag_path=str(bag) if bag else None)))
         with open(log, "a") as f:
             for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
                 f.write(json.dumps(info) + "\n")

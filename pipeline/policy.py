@@ -55,8 +55,8 @@ class PolicyDriver:
             z = self.encoder.encode(torch.from_numpy(obs))  # (1, V, C, h, w)
             done = torch.from_numpy(np.stack(self.executed)[None]).float() if self.executed else None
             self.stream.observe(z, done)
-            latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video, self.gen,
-                                                                self.noise_scale)
+            latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video,
+                                                           self.gen, self.noise_scale)
             self.compute_s.append(time.perf_counter() - t0)
             self.queue = list(actions[0].cpu().numpy().astype(np.float64))
             self.executed = []
