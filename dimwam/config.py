@@ -15,7 +15,9 @@ Variants are configurations of the same code (DESIGN.md §5): `lingbot-va` (no m
 Sizing of `default` (bench/train.py, torch 2.13 CPU, 1 thread, 100-frame episodes, CPU-seconds so that the
 numbers hold on a shared machine): one AdamW step on 4 windows x 30 segments costs 1.1 CPU-s with the 8 x 12
 memory (~110 segments per CPU-s) and 0.7 CPU-s without (~170). 1,500 steps = 180k segments, ~33 epochs of 50
-demonstrations of ~110 frames, in ~28 CPU-min: under 30 min on 2 cores. LingBot-VA's 2 x 2 latent patches
+demonstrations of ~110 frames, in ~28 CPU-min: under 30 min on 2 cores. Measured end to end on an idle
+2-core machine (`dimwam train data/pbb`, torch's default two threads, 50 put_back_block demonstrations):
+17 min 41 s for DiM-WAM 8 x 12, and 0.42 s per step (~11 min) for the baseline. LingBot-VA's 2 x 2 latent patches
 (32 tokens per frame instead of 8) halve the throughput, hence 4 x 4; the window is the paper's 30 frames,
 which the tasks' evidence gaps are built around (pipeline/tasks/base.py).
 """
