@@ -22,7 +22,9 @@ demonstrations of ~110 frames, in ~28 CPU-min: under 30 min on 2 cores. Measured
 which the tasks' evidence gaps are built around (pipeline/tasks/base.py).
 """
 
+import dataclasses
 import difflib
+import json
 from dataclasses import dataclass, field, replace
 
 from dimwam.backbone import BackboneConfig
@@ -253,3 +255,82 @@ def get_preset(name: str, variant: str | None = None) -> Preset:
         name, variant = name.split("/", 1)
     preset = _lookup(PRESETS, name, "preset")()
     return with_variant(preset, variant) if variant is not None else preset
+
+
+def override(preset: Preset, assignments) -> Preset:
+    """The preset with `PATH=VALUE` assignments applied, e.g. "model.backbone.patch=2" or "train.lr=1e-4".
+
+    PATH names fields of the nested config (see `dimwam train --help` for where they live); VALUE is parsed as
+    JSON (numbers, true/false, null, lists) and must have the type the field holds, ints accepted for floats.
+    All assignments are made first and every config's own checks run once on the result, so fields that must
+    agree (data.cameras and model.backbone.cameras) can be changed together. A typo gets a "did you mean";
+    the errors are PresetErrors.
+    """
+    if not assignments:
+        return preset
+    d = dataclasses.asdict(preset)
+    for text in assignments:
+        path, sep, raw = text.partition("=")
+        if not sep or not path:
+            raise PresetError(f"--set wants PATH=VALUE, e.g. model.backbone.patch=2; got {text!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # a bare string
+        _assign(d, path.split("."), value, path)
+    try:
+        return config_from_dict(Preset, d)
+    except (TypeError, ValueError) as e:
+        if isinstance(e, PresetError):
+            raise
+        raise PresetError(f"--set {' '.join(assignments)}: {e}") from None
+
+
+def _assign(d: dict, keys, value, path: str) -> None:
+    key = keys[0]
+    if key not in d:
+        close = difflib.get_close_matches(key, list(d), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise PresetError(f"--set {path}: no field {key!r} here{hint} (fields: {', '.join(d)})")
+    old = d[key]
+    if len(keys) > 1:
+        if not isinstance(old, dict):
+            raise PresetError(f"--set {path}: {key!r} is {json.dumps(old)}, not a config with fields"
+                              + (" (this variant has no memory)" if old is None and key == "memory" else ""))
+        return _assign(old, keys[1:], value, path)
+    if isinstance(old, dict):
+        raise PresetError(f"--set {path}: {key!r} is a whole config; set one of its fields, e.g. {path}.{next(iter(old))}=...")
+    if isinstance(old, bool) or isinstance(value, bool):
+        ok = isinstance(old, bool) and isinstance(value, bool)
+    elif isinstance(old, float):
+        ok = isinstance(value, (int, float))
+    elif isinstance(old, (tuple, list)):
+        ok = isinstance(value, list)
+    else:
+        ok = old is None or value is None or isinstance(value, type(old))
+    if not ok:
+        shown = list(old) if isinstance(old, tuple) else old
+        raise PresetError(f"--set {path}: expected a {type(old).__name__} like {json.dumps(shown)}, got {json.dumps(value)}")
+    d[key] = float(value) if isinstance(old, float) else value
+
+
+def config_from_dict(cls, d):
+    """Rebuild a nested config dataclass from `dataclasses.asdict` output (tuples and Optional fields included)."""
+    import types
+    import typing
+
+    def build(tp, v):
+        if v is None:
+            return None
+        origin = typing.get_origin(tp)
+        if origin in (typing.Union, types.UnionType):
+            inner = [a for a in typing.get_args(tp) if a is not type(None)]
+            return build(inner[0], v) if len(inner) == 1 else v
+        if dataclasses.is_dataclass(tp):
+            hints = typing.get_type_hints(tp)
+            return tp(**{f.name: build(hints[f.name], v[f.name]) for f in dataclasses.fields(tp) if f.name in v})
+        if origin is tuple or tp is tuple:
+            return tuple(v)
+        return v
+
+    return build(cls, d)

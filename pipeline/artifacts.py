@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from dimwam.config import config_from_dict  # noqa: F401  re-exported: the inverse of config_to_dict
 from pipeline.errors import DimwamError
 
 ENCODER_DIR = "encoder"
@@ -71,28 +72,7 @@ def load_encoder(path: Path):
 
 
 def config_to_dict(cfg) -> dict:
-    """A (nested) frozen config dataclass as plain JSON data."""
+    """A (nested) frozen config dataclass as plain JSON data; `config_from_dict` (dimwam/config.py) inverts it."""
     return asdict(cfg)
 
 
-def config_from_dict(cls, d):
-    """Rebuild a nested config dataclass from `config_to_dict` output (tuples and Optional fields included)."""
-    import dataclasses
-    import types
-    import typing
-
-    def build(tp, v):
-        if v is None:
-            return None
-        origin = typing.get_origin(tp)
-        if origin in (typing.Union, types.UnionType):
-            inner = [a for a in typing.get_args(tp) if a is not type(None)]
-            return build(inner[0], v) if len(inner) == 1 else v
-        if dataclasses.is_dataclass(tp):
-            hints = typing.get_type_hints(tp)
-            return tp(**{f.name: build(hints[f.name], v[f.name]) for f in dataclasses.fields(tp) if f.name in v})
-        if origin is tuple or tp is tuple:
-            return tuple(v)
-        return v
-
-    return build(cls, d)

@@ -8,17 +8,19 @@ from pipeline.errors import DimwamError
 from pipeline.training import RunInfo
 
 
-def prepare(dirs: list[Path], preset_name: str, memory: str | None, progress_head: bool):
-    """memory None keeps the preset's own memory; "none" is the LingBot-VA baseline (no memory, no progress)."""
+def prepare(dirs: list[Path], preset_name: str, memory: str | None, progress_head: bool, overrides=()):
+    """memory None keeps the preset's own memory; "none" is the LingBot-VA baseline (no memory, no progress);
+    overrides: `PATH=VALUE` strings applied last (`dimwam.config.override`)."""
     from dataclasses import replace
 
-    from dimwam.config import get_preset, with_memory
+    from dimwam.config import get_preset, override, with_memory
 
     preset = get_preset(preset_name)
     if memory is not None:
         preset = with_memory(preset, memory, progress_head and memory != "none")
     elif not progress_head and preset.model.memory is not None:
         preset = replace(preset, model=replace(preset.model, progress_head=False))
+    preset = override(preset, overrides)
     stores = open_stores(dirs, need_latents=True)
     infos = [i for s in stores for i in s.infos()]
     tmcs = sorted({i["tmc"] for i in infos})

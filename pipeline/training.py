@@ -189,7 +189,7 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
                "datasets": sorted(run.datasets)}
         if then != now:
             raise DimwamError(f"--resume: {out} was trained with other settings ({config_difference(then, now)}); "
-                              "resume with the same options (e.g. --preset, --memory) or train into a new --out")
+                              "resume with the same options (--preset, --memory, --set) or train into a new --out")
         model.load_state_dict(load_file(str(out / "weights.safetensors")))
         state = torch.load(out / "state.pt", weights_only=False)
         opt.load_state_dict(state["optimizer"])

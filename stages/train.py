@@ -18,6 +18,9 @@ def train(
     steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps (default: the preset's)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
     checkpoint_every: int = typer.Option(200, "--checkpoint-every", help="Steps between checkpoints."),
+    set_: List[str] = typer.Option([], "--set", help="Change one preset field, PATH=VALUE (repeatable), e.g. "
+                                   "model.backbone.patch=2, train.lr=1e-4, model.objective.skip_video_prob=0.5; "
+                                   "recorded in the checkpoint, needed again for --resume."),
 ):
     """Train the world action model with memory carried from each episode's first segment.
 
@@ -27,7 +30,7 @@ def train(
     """
     from pipeline.train_run import prepare
 
-    p, episodes, run = prepare(dirs, preset, memory, not no_progress_head)
+    p, episodes, run = prepare(dirs, preset, memory, not no_progress_head, set_)
     from pipeline.training import train as run_training
 
     total = steps if steps is not None else p.train.steps

@@ -173,3 +173,17 @@ def test_training_windows_cover_every_segment_alike(frames, segments):
     floor = min(1.0, segments / (frames + segments - 1))
     assert p.min() >= 0.93 * floor, (p.min(), floor)
     assert p.max() <= 2 * max(floor, p.min()), (p.max(), p.min())  # clamping favours the ends, at most 2x
+
+
+def test_set_changes_the_preset_and_is_recorded(encoded, tmp_path):
+    ck = tmp_path / "ck"
+    p = run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 1, "--set", "model.backbone.patch=1",
+                "--set", "train.lr=0.002")
+    assert p.returncode == 0, p.stderr[-2000:]
+    cfg = json.loads((ck / "config.json").read_text())["preset"]
+    assert cfg["model"]["backbone"]["patch"] == 1 and cfg["train"]["lr"] == 0.002
+    # resuming without the same --set names the difference; a typo is a one-line error
+    assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2, "--resume",
+                              "--set", "train.lr=0.002"), "preset.model.backbone.patch: 1 -> 2", "--set")
+    assert_user_error(run_cli("train", encoded, "--out", tmp_path / "x", "--preset", "debug", "--set",
+                              "model.backbone.pach=1"), "did you mean 'patch'")

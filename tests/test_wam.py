@@ -348,3 +348,22 @@ def test_tiny_overfit():
     assert last["video"] < first["video"] / 3, (first, last)
     assert last["action"] < first["action"] / 5, (first, last)
     assert last["prog"] < first["prog"] / 2, (first, last)
+
+
+def test_override_sets_nested_fields_with_their_types_and_checks():
+    from dimwam.config import PresetError, override
+
+    p = override(get_preset("default"), ["model.backbone.patch=2", "train.lr=1", "model.objective.skip_video_prob=0.5",
+                                         "data.cameras=[\"head\"]", "model.backbone.cameras=1"])
+    assert p.model.backbone.patch == 2 and p.model.backbone.tokens_per_frame == 16  # 1 camera x (8 / 2)^2
+    assert p.train.lr == 1.0 and isinstance(p.train.lr, float) and p.data.cameras == ("head",)
+    assert p.model.objective.skip_video_prob == 0.5
+    assert override(get_preset("default"), []) == get_preset("default")
+    for bad, needle in [("model.backbone.pach=2", "did you mean 'patch'"), ("train.lr=fast", "expected a float"),
+                        ("train.steps=0", "steps must be >= 1"), ("model=1", "whole config"), ("oops", "PATH=VALUE"),
+                        ("data.cameras=[\"head\"]", "number of data cameras"),  # Preset's cross-field check
+                        ("model.progress_head=1", "expected a bool")]:
+        with pytest.raises(PresetError, match=needle.replace("(", r"\(")):
+            override(get_preset("default"), [bad])
+    with pytest.raises(PresetError, match="no memory"):
+        override(get_preset("default/lingbot-va"), ["model.memory.banks=4"])
