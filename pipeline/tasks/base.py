@@ -207,9 +207,20 @@ class MemoryTaskEnv(ManipulationEnv):
         """task hook: the stage machine's verdict so far."""
         raise NotImplementedError
 
-    def memory_info(self) -> dict:
-        """task hook: memory variable value, chance, evidence interval [start, end) and decision step (steps)."""
+    def evidence_end(self) -> int | None:
+        """task hook: the control step at which the memory evidence ends (None while not yet known)."""
         raise NotImplementedError
+
+    def memory_value(self):
+        """The episode's value of the memory variable (a task whose variant names it otherwise overrides this)."""
+        return self.variant[self.memory_variable]
+
+    def memory_info(self) -> dict:
+        """Memory variable value, chance (1 / n_choices), evidence interval [0, end) and the step of the first
+        "decision" event (None before it), for the episode metadata and `dimwam audit`."""
+        decision = next((t for t, e in self.events if e == "decision"), None)
+        return {"memory_variable": self.memory_variable, "value": self.memory_value(),
+                "chance": 1.0 / self.n_choices, "evidence": [0, self.evidence_end()], "decision_step": decision}
 
     def expert(self):
         """task hook: a generator of (eef target xyz, yaw, gripper) per control step, from privileged state."""

@@ -98,10 +98,8 @@ class ObserveAndPickUp(MemoryTaskEnv):
         return Outcome(success=success, stages_done=self.stage, n_stages=3, choice=choice,
                        extra={"moved_early": self.moved_early})
 
-    def memory_info(self):
-        decision = next((t for t, e in self.events if e == "decision"), None)
-        return {"memory_variable": self.memory_variable, "value": self.variant["target_colour"],
-                "chance": 1.0 / len(COLOURS), "evidence": [0, CUE_STEPS], "decision_step": decision}
+    def evidence_end(self):
+        return CUE_STEPS
 
     def expert(self):
         c = ex.Cursor(self)

@@ -62,10 +62,8 @@ class PressButton(MemoryTaskEnv):
         done = min(n, count) + (1 if success else 0)
         return Outcome(success=success, stages_done=done, n_stages=count + 1, choice=n if confirm is not None else None)
 
-    def memory_info(self):
-        decision = next((t for t, e in self.events if e == "decision"), None)
-        return {"memory_variable": self.memory_variable, "value": self.variant["count"],
-                "chance": 1.0 / len(LAMPS), "evidence": [0, CUE_STEPS], "decision_step": decision}
+    def evidence_end(self):
+        return CUE_STEPS
 
     def expert(self):
         c = ex.Cursor(self)

@@ -58,11 +58,8 @@ class PutBackBlock(MemoryTaskEnv):
         choice = self.mat_under_block() if self.stage >= 2 else None
         return Outcome(success=self.stage == 3, stages_done=self.stage, n_stages=3, choice=choice)
 
-    def memory_info(self):
-        ev_end = self.stage_steps[0] if self.stage_steps else None
-        decision = next((t for t, e in self.events if e == "decision"), None)
-        return {"memory_variable": self.memory_variable, "value": self.variant["start_mat"],
-                "chance": 1.0 / len(MATS), "evidence": [0, ev_end], "decision_step": decision}
+    def evidence_end(self):
+        return self.stage_steps[0] if self.stage_steps else None
 
     def expert(self):
         c = ex.Cursor(self)

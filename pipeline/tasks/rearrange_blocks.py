@@ -92,14 +92,10 @@ class RearrangeBlocks(MemoryTaskEnv):
         return Outcome(success=success, stages_done=self.stage, n_stages=3, choice=choice,
                        extra={"presses": len(self.presses())})
 
-    def memory_info(self):
+    def evidence_end(self):
         if self.over_button is not None:
-            ev_end = self.over_button
-        else:
-            ev_end = self.stage_steps[0] if self.stage_steps else None
-        decision = next((t for t, e in self.events if e == "decision"), None)
-        return {"memory_variable": self.memory_variable, "value": self.variant["first_mat"],
-                "chance": 1.0 / len(MATS), "evidence": [0, ev_end], "decision_step": decision}
+            return self.over_button
+        return self.stage_steps[0] if self.stage_steps else None
 
     def expert(self):
         v = self.variant

@@ -134,14 +134,13 @@ class SwapBlocks(MemoryTaskEnv):
         return Outcome(success=success, stages_done=self.stage, n_stages=4, choice=choice,
                        extra={"stacked": self.stacked, "presses": len(self.presses())})
 
-    def memory_info(self):
+    def evidence_end(self):
         if self.last_move_over is not None:
-            ev_end = self.last_move_over
-        else:
-            ev_end = self.stage_steps[1] if len(self.stage_steps) > 1 else None
-        decision = next((t for t, e in self.events if e == "decision"), None)
-        return {"memory_variable": self.memory_variable, "value": self.variant["layout"],
-                "chance": 1.0 / self.n_choices, "evidence": [0, ev_end], "decision_step": decision}
+            return self.last_move_over
+        return self.stage_steps[1] if len(self.stage_steps) > 1 else None
+
+    def memory_value(self):
+        return self.variant["layout"]  # the start layout, 0-5 (memory_variable "start_layout")
 
     def _move(self, c, k, block, pad):
         """Move k (0-2): `block` onto `pad`, at the pose drawn for this move."""
