@@ -12,6 +12,7 @@ cache is full.
 
     python bench/train.py                                  # debug and default, with and without memory
     python bench/train.py --preset default --variant 4x8 --batch 8 --threads 2
+    python bench/train.py --preset default --set model.backbone.patch=2 --no-stream   # LingBot-VA's 2x2 patches
 """
 
 import argparse
@@ -21,7 +22,7 @@ import time
 
 import torch
 
-from dimwam.config import get_preset
+from dimwam.config import get_preset, override
 from dimwam.wam import ACTIONS, INSTRUCTION, LATENTS, START, WorldActionModel
 
 
@@ -103,6 +104,8 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-stream", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                    help="change a preset field for every model benched, as `dimwam train --set`")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average "
@@ -111,7 +114,7 @@ def main():
     for name in args.preset:
         for variant in args.variant:
             v = None if variant in (None, "None", "own") else variant
-            p = get_preset(name, variant=v)
+            p = override(get_preset(name, variant=v), args.set)
             batch = args.batch or p.train.batch_size
             params, dt, sps, ct = train_speed(p, batch, args.frames, args.steps)
             b = p.model.backbone
@@ -134,8 +137,9 @@ def main():
         if mem and base:
             print(f"ratio {name}: DiM-WAM / LingBot-VA CPU-s per training step: {mem[0] / base[0]:.2f}x (target <= 1.3x)")
         if mem and mem[1] is not None:
-            full = recompute_speed(get_preset(name))
-            print(f"ratio {name}: streaming with KV cache vs recomputing the {get_preset(name).model.backbone.window}-frame "
+            p = override(get_preset(name), args.set)
+            full = recompute_speed(p)
+            print(f"ratio {name}: streaming with KV cache vs recomputing the {p.model.backbone.window}-frame "
                   f"window at every denoising step: {full:.0f} ms / {mem[1]:.0f} ms per chunk = {full / mem[1]:.1f}x (target >= 5x)")
 
 
