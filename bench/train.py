@@ -1,6 +1,6 @@
 """Throughput of the world action model on this machine (issue 5): training segments/s and streaming latency.
 
-Training: AdamW steps of `WorldActionModel.loss` on synthetic episodes shaped like the data (F frames, J = 4
+Training: AdamW steps of `WorldActionModel.loss`, the models of a preset taking turns step by step on synthetic episodes shaped like the data (F frames, J = 4
 actions per frame), batch windows of S = objective.segments segments starting at frame F - S, so memory is written
 from frame 0 through F - 1 as in `dimwam train`. A "segment" is one (latent frame, action chunk) pair carrying
 loss; segments/s = batch x S / seconds per optimiser step (forward + backward + AdamW). The median of the timed
@@ -26,7 +26,7 @@ from dimwam.config import get_preset, override
 from dimwam.wam import ACTIONS, INSTRUCTION, LATENTS, START, WorldActionModel
 
 
-def train_speed(preset, batch, frames, steps, warmup=2):
+def _train_setup(preset, batch, frames):
     m = WorldActionModel(preset.model)
     c, S = preset.model.backbone, preset.model.objective.segments
     S = min(S, frames)
@@ -35,19 +35,28 @@ def train_speed(preset, batch, frames, steps, warmup=2):
     act = torch.randn(batch, frames * c.actions_per_segment, c.action_dim, generator=g)
     b = {LATENTS: lat, ACTIONS: act, INSTRUCTION: "put the block back where it started",
          START: torch.full((batch,), frames - S)}
-    opt = torch.optim.AdamW(m.parameters(), lr=1e-4)
-    times, cpu = [], []
+    return m, b, torch.optim.AdamW(m.parameters(), lr=1e-4), g, batch * S
+
+
+def train_speeds(setups, steps, warmup=2):
+    """One optimiser step of each model in turn, `steps` rounds after `warmup`: interleaved, so that the load of a
+    shared machine drifts over all of them alike. -> per model (params, s/step, segments/s, CPU-s/step), medians."""
+    times, cpu = [[] for _ in setups], [[] for _ in setups]
     for i in range(warmup + steps):
-        t, c0 = time.perf_counter(), time.process_time()
-        loss, _ = m.loss(b, generator=g)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if i >= warmup:
-            times.append(time.perf_counter() - t)
-            cpu.append(time.process_time() - c0)
-    dt, ct = statistics.median(times), statistics.median(cpu)
-    return sum(p.numel() for p in m.parameters()), dt, batch * S / dt, ct
+        for n, (m, b, opt, g, _) in enumerate(setups):
+            t, c0 = time.perf_counter(), time.process_time()
+            loss, _ = m.loss(b, generator=g)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if i >= warmup:
+                times[n].append(time.perf_counter() - t)
+                cpu[n].append(time.process_time() - c0)
+    out = []
+    for (m, *_, segs), ts, cs in zip(setups, times, cpu):
+        dt = statistics.median(ts)
+        out.append((sum(p.numel() for p in m.parameters()), dt, segs / dt, statistics.median(cs)))
+    return out
 
 
 @torch.no_grad()
@@ -112,16 +121,16 @@ def main():
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, {args.frames}-frame episodes")
     results = {}
     for name in args.preset:
-        for variant in args.variant:
-            v = None if variant in (None, "None", "own") else variant
-            p = override(get_preset(name, variant=v), args.set)
-            batch = args.batch or p.train.batch_size
-            params, dt, sps, ct = train_speed(p, batch, args.frames, args.steps)
+        presets = {v: override(get_preset(name, variant=v), args.set)
+                   for v in (None if x in (None, "None", "own") else x for x in args.variant)}
+        batches = {v: args.batch or p.train.batch_size for v, p in presets.items()}
+        speeds = train_speeds([_train_setup(p, batches[v], args.frames) for v, p in presets.items()], args.steps)
+        for (v, p), (params, dt, sps, ct) in zip(presets.items(), speeds):
             b = p.model.backbone
             mem = p.model.memory
             line = (f"{name}/{v or 'dim-wam'}: {params / 1e6:.2f} M params, D {b.d_model} x {b.layers} layers, "
                     f"{b.tokens_per_frame} video tokens/frame, window {b.window}, S {p.model.objective.segments}, "
-                    f"memory {f'{mem.banks}x{mem.slots}' if mem else 'none'}; batch {batch}: "
+                    f"memory {f'{mem.banks}x{mem.slots}' if mem else 'none'}; batch {batches[v]}: "
                     f"{dt:.2f} s/step, {sps:.1f} training segments/s ({ct:.2f} CPU-s/step)")
             if not args.no_stream:
                 o, pr, sk = stream_speed(p)

@@ -300,9 +300,16 @@ class SelfAttention(nn.Module):
     def _heads(self, x):
         return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (B, L, D) -> (B, H, L, E)
 
-    def keys_values(self, x, cs):
-        """x (B, L, D), cs RoPE of its positions -> rotated keys and values, each (B, H, L, E)."""
-        return apply_rope(self._heads(self.norm_k(self.to_k(x))), cs), self._heads(self.to_v(x))
+    def keys_values(self, x, cs, index=None):
+        """x (B, L, D), cs RoPE of its positions -> rotated keys and values, each (B, H, L, E).
+
+        With index (B, L) long, x is a table (U, D) of distinct tokens and token l of row b is x[index[b, l]]: the
+        projections run once per table row and are gathered before the (per-position) rotation.
+        """
+        k, v = self.norm_k(self.to_k(x)), self.to_v(x)
+        if index is not None:
+            k, v = k[index], v[index]  # (B, L, D)
+        return apply_rope(self._heads(k), cs), self._heads(v)
 
     def forward(self, x, cs, mask, prefix=None, memory=None):
         """x (B, L, D) -> out (B, L, D) and the (k, v) of x, each (B, H, L, E), for a KV cache.
@@ -376,9 +383,10 @@ class Block(nn.Module):
         self.table = nn.Parameter(torch.zeros(6, D))  # learned offsets of the 6 modulations (adaLN-Zero: 0)
         self.memory_norm = nn.LayerNorm(D, eps=1e-6)  # memory tokens -> this block's keys/values
 
-    def memory_kv(self, tokens, cs):
-        """Memory tokens (B, M, D) and their RoPE -> (k, v), each (B, H, M, E). Never cached."""
-        return self.attn.keys_values(self.memory_norm(tokens), cs)
+    def memory_kv(self, tokens, cs, index=None):
+        """Memory tokens (B, M, D) and their RoPE -> (k, v), each (B, H, M, E). Never cached.
+        With index (B, M), tokens is a table (U, D) of distinct ones (`SelfAttention.keys_values`)."""
+        return self.attn.keys_values(self.memory_norm(tokens), cs, index)
 
     def forward(self, x, mod, cs, text, text_mask, mask, prefix=None, memory=None):
         """x (B, L, D), mod (B, L, 6, D) -> x (B, L, D) and the (k, v) of x for a KV cache."""
@@ -506,23 +514,29 @@ class Backbone(nn.Module):
         tokens: L current tokens; mask (B|1, L, X) bool over keys [prefix | current | memory];
         text (B, T, D) encoded instruction, text_mask (B, T); prefix: per-block (k, v) of cached clean tokens,
         each (B, H, Lc, E), or None; memory: (tokens (B, M, D), positions (B, M)) or None. Or mask a `Layout`
-        (training fast path, `partition`), with memory grouped per segment: (tokens (B, S, M, D), positions (B, S, M)).
+        (training fast path, `partition`), with memory grouped per segment: (tokens (B, S, M, D), positions (B, S, M)),
+        or (unique (U, D), positions (B, S, M), index (B, S, M)) with token (b, s, m) = unique[index[b, s, m]].
         memory_kv: per-block (k, v) from `memory_kv`, instead of memory (dense masks only).
         Returns hidden (B, L, D) after the output adaLN norm, and per-block (k, v) of the current tokens.
         """
         cs = self.rope(tokens.pos)
         grouped = isinstance(mask, Layout)
+        mem_index = None
         if memory is not None:
-            mem_tokens, mem_pos = memory
-            S = mem_tokens.shape[1] if grouped else None
-            if grouped:  # (B, S, M, D) -> one flat sequence for the projections, regrouped below
-                mem_tokens, mem_pos = mem_tokens.flatten(1, 2), mem_pos.flatten(1, 2)  # (B, S M, D), (B, S M)
+            mem_tokens, mem_pos = memory[:2]
+            S = mem_pos.shape[1] if grouped else None
+            if grouped:  # (B, S, M, ...) -> one flat sequence for the projections, regrouped below
+                mem_pos = mem_pos.flatten(1, 2)  # (B, S M)
+                if len(memory) == 3:
+                    mem_index = memory[2].flatten(1, 2)  # (B, S M) into the table mem_tokens (U, D)
+                else:
+                    mem_tokens = mem_tokens.flatten(1, 2)  # (B, S M, D)
             mem_cs = self.memory_rope(mem_pos)
         x, kvs = tokens.x, []
         for i, block in enumerate(self.blocks):
             mem_kv = memory_kv[i] if memory_kv is not None else None
             if memory is not None:
-                mem_kv = block.memory_kv(mem_tokens, mem_cs)  # each (B, H, M', E)
+                mem_kv = block.memory_kv(mem_tokens, mem_cs, mem_index)  # each (B, H, M', E)
                 if grouped:
                     mem_kv = tuple(t.unflatten(2, (S, -1)) for t in mem_kv)  # (B, H, S, M, E)
             x, kv = block(x, tokens.mod, cs, text, text_mask, mask,

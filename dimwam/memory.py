@@ -189,13 +189,14 @@ def _first_true(x):
     return x.max(dim=-1).indices
 
 
-def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=False):
+def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=False, return_src=False):
     """Update every bank with its candidate event e_new = (u, t, 1, 1) by Algorithm 1. Pure: no parameters.
 
     state: MemoryState (B, K, N, D); candidates (B, K, D), the bank-conditioned features u~; t the segment
     index, an int/float or a (B,) tensor; tau the decay of eq:merge_priority (default N - 1).
     Returns the new MemoryState in the candidates' dtype, and with return_branch also a (B, K) long tensor of
-    `Branch` codes. All tests are evaluated for every bank at once and each bank's return path is one row of
+    `Branch` codes, with return_src also the (B, K, N) long slot map: new slot n holds pool entry src[..., n] of
+    [old slot 0, ..., old slot N-1, e_new, e_pq] (callers track where each event came from with it). All tests are evaluated for every bank at once and each bank's return path is one row of
     `_return_paths`, so there is no Python loop over banks or slots; gradients reach the candidates through
     row gathers and the weighted mean of eq:mass_merge.
     """
@@ -258,7 +259,8 @@ def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=F
 
     new = MemoryState(tok.view(-1, D).index_select(0, (bank + src).flatten()).view(B, K, N, D),  # (B, K, N, D)
                       time.gather(-1, src), mass.gather(-1, src), valid.gather(-1, src))
-    return (new, branch) if return_branch else new
+    out = (new,) + ((branch,) if return_branch else ()) + ((src,) if return_src else ())
+    return out if len(out) > 1 else new
 
 
 # -----------------------------------------------------------------------------

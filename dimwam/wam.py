@@ -92,13 +92,55 @@ def _rows(state: MemoryState, keep) -> MemoryState:
 
 class MemoryRead(NamedTuple):
     """Memory readouts of S segments: tokens (B, S, M, D), positions (B, S, M), mask (B, S, M); state M_i as a
-    MemoryState of B S rows (gradient through the last writes); progress logits (B, S, P) or None."""
+    MemoryState of B S rows (gradient through the last writes); progress logits (B, S, P) or None; and, when
+    de-duplicated, the distinct tokens (U, D) with index (B, S, M) long: tokens[b, s, m] == unique[index[b, s, m]],
+    the same value reached by the same computation (so a gather of `unique` has the same gradients too)."""
 
     tokens: torch.Tensor
     positions: torch.Tensor
     mask: torch.Tensor
     state: MemoryState
     progress_logits: torch.Tensor | None
+    unique: torch.Tensor | None = None
+    index: torch.Tensor | None = None
+
+
+class _EventIds:
+    """Integer names of memory events in `memory_readouts`, carried through Algorithm 1 by its slot maps.
+
+    Two slots share a name only if they hold the same tensor computed the same way: an event of the no-gradient
+    chain (one name per written candidate and per merge, shared by every window row that starts from it); a
+    candidate written with gradient (one name per episode row, frame and bank: every window row gathers the same
+    candidate tensor); a merge made with gradient (one name per window row, write and bank, never shared). Empty
+    slots are -1. Names of the three kinds never collide.
+    """
+
+    def __init__(self, B, S, K, N, Fr, device):
+        self.B, self.S, self.K, self.N, self.Fr, self.device = B, S, K, N, Fr, device
+        self.grad_base = 2 * Fr * B * K  # after every chain name
+        self.merge_base = self.grad_base + B * Fr * K
+
+    def empty(self, rows):
+        return torch.full((rows, self.K, self.N), -1, dtype=torch.long, device=self.device)
+
+    @staticmethod
+    def _pool(old, new, merge, src):
+        """Names of the pool [old slots | e_new | e_pq] -> names after the write with slot map src (R, K, N)."""
+        return torch.cat([old, new[..., None], merge[..., None]], dim=-1).gather(-1, src)
+
+    def chain_write(self, old, src, j: int):
+        """Names after the chain's write of frame j (rows = episode rows B)."""
+        new = 2 * j * self.B * self.K + torch.arange(self.B * self.K, device=self.device).view(self.B, self.K)
+        return self._pool(old, new, new + self.B * self.K, src)
+
+    def grad_write(self, old, src, j, r: int):
+        """Names after write r (0..truncation-1) with gradient of frames j (B, S) (rows = B S window rows)."""
+        k = torch.arange(self.K, device=self.device)
+        b = torch.arange(self.B, device=self.device)[:, None]  # (B, 1)
+        new = self.grad_base + ((b * self.Fr + j).flatten()[:, None] * self.K + k)  # (B S, K)
+        row = torch.arange(self.B * self.S, device=self.device)[:, None]
+        merge = self.merge_base + ((r * self.B * self.S + row) * self.K + k)  # (B S, K)
+        return self._pool(old, new, merge, src)
 
 
 class WorldActionModel(nn.Module):
@@ -112,6 +154,7 @@ class WorldActionModel(nn.Module):
         self.dhem = DHEM(cfg.memory) if cfg.memory is not None else None
         if self.dhem is not None:  # where-in-the-image of each event feature token (see the module docstring)
             self.event_pos = nn.Parameter(torch.randn(b.tokens_per_frame, b.d_model) * 0.02)
+        self.dedupe_memory = True  # training: key/value projections once per distinct event (exact; see MemoryRead)
         self.register_buffer("action_low", -torch.ones(b.action_dim))
         self.register_buffer("action_high", torch.ones(b.action_dim))
 
@@ -145,36 +188,54 @@ class WorldActionModel(nn.Module):
 
         features (B, F, Lv, D): event features of frames 0..F-1; segments (B, S) long with i <= F: M_i holds the
         writes of frames 0..i-1. The loss at segment i reaches the writes of frames i-truncation .. i-1 only.
+        With `dedupe_memory`, the readout also names each token's event (`_event_ids`), so that the backbone
+        projects every distinct event once instead of once per segment (same values and gradients).
         """
         dhem, trunc = self.dhem, self.cfg.objective.truncation
         tau = dhem.cfg.decay
         B, Fr = features.shape[:2]
         S = segments.shape[1]
+        K, N = dhem.cfg.banks, dhem.cfg.slots
         first = (segments - trunc).clamp_min(0)  # (B, S) first write that carries gradient
         lo = int(first.min())  # frames before lo can get no gradient: extract their candidates without a graph
         with torch.no_grad():
             early = dhem.writer(features[:, :lo].flatten(0, 1)).unflatten(0, (B, lo))  # (B, lo, K, D)
         late = dhem.writer(features[:, lo:].flatten(0, 1)).unflatten(0, (B, Fr - lo))  # (B, F-lo, K, D)
         cands = torch.cat([early, late], dim=1)  # (B, F, K, D)
-        chain = [dhem.init_state(B)]  # M_0 .. M_max(first), no gradient
-        with torch.no_grad():
+        ids = _EventIds(B, S, K, N, Fr, segments.device)
+        chain, chain_ids = [dhem.init_state(B)], [ids.empty(B)]  # M_0 .. M_max(first), no gradient
+        with torch.inference_mode():  # (cheaper than no_grad; the stacked states below are ordinary tensors)
             detached = cands.detach()
             for j in range(int(first.max())):
-                chain.append(write_events(chain[-1], detached[:, j], j, tau=tau))
+                state, src = write_events(chain[-1], detached[:, j], j, tau=tau, return_src=True)
+                chain.append(state)
+                chain_ids.append(ids.chain_write(chain_ids[-1], src, j))
         rows = torch.arange(B, device=segments.device)[:, None]
         stacked = [torch.stack([getattr(m, f) for m in chain], 1)[rows, first].flatten(0, 1)  # (B S, K, N, ...)
                    for f in ("tokens", "time", "mass", "valid")]
         state = MemoryState(*stacked)  # M_{i - trunc}, detached: the truncation boundary
+        event = torch.stack(chain_ids, 1)[rows, first].flatten(0, 1)  # (B S, K, N) event ids of M_{i - trunc}
         for r in range(trunc):  # alg:memory_update on the last `trunc` real frames, with gradient
-            j = first + r  # (B, S) frame written at this step
+            j = first + r  # (B S) frame written at this step
             cand = cands[rows, j.clamp(max=Fr - 1)].flatten(0, 1)  # (B S, K, D)
-            new = write_events(state, cand, j.flatten().to(cand.dtype), tau=tau)  # alg:memory_update, t (B S,)
-            state = _select((j < segments).flatten(), new, state)  # only writes of frames before segment i
+            new, src = write_events(state, cand, j.flatten().to(cand.dtype), tau=tau, return_src=True)  # alg:memory_update
+            apply = (j < segments).flatten()  # only writes of frames before segment i
+            state = _select(apply, new, state)
+            event = torch.where(apply[:, None, None], ids.grad_write(event, src, j.clamp(max=Fr - 1), r), event)
         readout: MemoryReadout = dhem.read(state, segments.flatten().float())  # eq:memory_readout, pi_cur = i
         logits = dhem.progress(readout).unflatten(0, (B, S)) if self.cfg.progress_head else None  # (B, S, P)
         M = readout.tokens.shape[1]
+        unique, index = None, None
+        if self.dedupe_memory:
+            event = event.transpose(1, 2).reshape(B * S * M)  # readout order: slot-major, bank-minor
+            event = event.masked_fill(~readout.mask.flatten(), -1)  # every invalid slot reads as the zero token
+            _, inv = torch.unique(event, return_inverse=True)  # (B S M,) distinct event of each token
+            at = torch.arange(inv.numel(), device=inv.device)
+            rep = torch.full((int(inv.max()) + 1,), inv.numel(), device=inv.device).scatter_reduce(
+                0, inv, at, reduce="amin")  # (U,) first token of each event
+            unique, index = readout.tokens.flatten(0, 1)[rep], inv.view(B, S, M)  # (U, D), (B, S, M)
         return MemoryRead(readout.tokens.reshape(B, S, M, -1), readout.positions.reshape(B, S, M),  # (B, S, M, D)
-                          readout.mask.reshape(B, S, M), state, logits)  # (B, S, M)
+                          readout.mask.reshape(B, S, M), state, logits, unique, index)  # (B, S, M)
 
     # --- the teacher-forced forward
 
@@ -217,6 +278,8 @@ class WorldActionModel(nn.Module):
             M = memory.tokens.shape[2]
             mmask = memory_mask(tok.segment, tok.noisy, seg.repeat_interleave(M), memory.mask.flatten(1))  # (B, L, S M)
             mem = (memory.tokens, memory.positions)  # (B, S, M, D), (B, S, M) grouped per segment
+            if memory.index is not None and not dense:  # each distinct event projected once (backbone.forward)
+                mem = (memory.unique, memory.positions, memory.index)
         if dense:  # the reference: one attention over [sequence | all memory] under the dense mask
             if memory is not None:
                 mask = torch.cat([mask.expand(B, -1, -1), mmask], dim=2)

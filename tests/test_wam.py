@@ -153,6 +153,31 @@ def test_truncated_chain_has_the_values_of_the_full_chain():
     assert torch.equal(read.state.valid.reshape(2, F, *state.valid.shape[1:])[:, -1], state.valid)
 
 
+def test_deduplicated_memory_projections_have_the_same_values_and_gradients():
+    # training projects each distinct memory event once (MemoryRead.unique/index); an event of the no-gradient
+    # chain and the same candidate written with gradient must stay apart, or gradient would cross the truncation
+    m = _model()
+    B, F = 2, 20  # long enough for Algorithm 1 to discard and merge in the 2 x 4 debug banks
+    batch = _batch(B, F)
+    batch[START] = torch.tensor([F - 6, 5])
+    feats = m.event_features(_latents(B, F)).detach()
+    read = m.memory_readouts(feats, torch.arange(6)[None] + torch.tensor([[F - 6], [5]]))
+    assert torch.equal(read.unique[read.index], read.tokens * read.mask[..., None])
+    assert read.unique.shape[0] < read.index.numel() // 2  # it does de-duplicate
+    grads, losses = [], []
+    for dedupe in (True, False):
+        m.dedupe_memory = dedupe
+        m.zero_grad()
+        total, _ = m.loss(batch, generator=torch.Generator().manual_seed(0))
+        total.backward()
+        losses.append(total.detach())
+        grads.append({n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None})
+    assert torch.allclose(losses[0], losses[1], rtol=1e-5)
+    assert grads[0].keys() == grads[1].keys() and "dhem.writer.queries" in grads[0]
+    for n in grads[0]:
+        assert torch.allclose(grads[0][n], grads[1][n], rtol=1e-4, atol=1e-6), n
+
+
 # -----------------------------------------------------------------------------
 # streaming == teacher-forced training forward
 
