@@ -1,0 +1,59 @@
+"""How well checkpoints imagine the next frame, against copying the last real one (docs/results.md).
+
+    python bench/video_prediction.py data/pbb data/ckpt/put_back_block/lingbot-va [more ckpts] [--episodes 2]
+
+For each checkpoint, the streaming policy observes a training episode's real latent frames and executed actions
+one segment at a time (as in closed loop, never off the demonstration) and imagines the next frame with its
+default Euler steps (`StreamingPolicy.predict`); the error is the mean squared error of that latent frame against
+the real next one. Two baselines from the same frames: "copy-last" (the next frame equals the current one) and
+"episode mean" (the episode's mean latent, what a model that ignores the observation can at best do). In
+LingBot-VA's scheme the noisy actions read the imagined frame, so a model whose frame is worse than copy-last
+acts on a picture of the wrong scene. Ratio < 1: better than copying the last frame. A sample is scored, not
+a mean: even a perfect model pays the spread of the next frame twice (sample and truth), so read a ratio a little
+above 1 as "not clearly worse" and a ratio near episode-mean / copy-last as "ignores what it sees".
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("data")
+    ap.add_argument("ckpts", nargs="+")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--segments", type=int, default=40, help="decisions per episode, from its first frame")
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale`")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    from pipeline.dataset import load_episodes, open_stores
+    from pipeline.training import load_model
+
+    for ck in args.ckpts:
+        model, preset, run, step = load_model(Path(ck))
+        n = run.frame_subsample[next(iter(run.frame_subsample))]
+        eps = load_episodes(open_stores([args.data]), frame_subsample=lambda tmc: n)[:args.episodes]
+        J = model.cfg.backbone.actions_per_segment
+        pred, copy, mean = [], [], []
+        for e in eps:
+            pol, g = model.stream(e.instruction, 1), torch.Generator().manual_seed(0)
+            avg = e.latents.mean(0)
+            for k in range(min(e.latents.shape[0] - 1, args.segments)):
+                pol.observe(e.latents[k][None], None if k == 0 else e.actions[(k - 1) * J:k * J][None])
+                lat, _, _ = pol.predict(generator=g, noise_scale=args.noise_scale)
+                true = e.latents[k + 1]
+                pred.append(((lat[0] - true) ** 2).mean().item())
+                copy.append(((e.latents[k] - true) ** 2).mean().item())
+                mean.append(((avg - true) ** 2).mean().item())
+        print(f"{ck} (step {step}): next-frame latent MSE {np.mean(pred):.3f}; copy-last {np.mean(copy):.3f}; "
+              f"episode mean {np.mean(mean):.3f} ({len(pred)} frames of {len(eps)} episodes)")
+        print(f"ratio {Path(ck).name}: imagined / copy-last MSE = {np.mean(pred) / np.mean(copy):.2f} "
+              "(< 1: better than copying the last frame)")
+
+
+if __name__ == "__main__":
+    main()
