@@ -14,7 +14,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import torch
 
 
 def main():
@@ -24,21 +23,13 @@ def main():
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--segments", type=int, default=60)
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    from pipeline.dataset import load_episodes, open_stores
-    from pipeline.training import load_model
+    from teacher_forced import checkpoints_on, decisions
 
-    for ck in args.ckpts:
-        model, preset, run, step = load_model(Path(ck))
-        n = run.frame_subsample[next(iter(run.frame_subsample))]
-        eps = load_episodes(open_stores([args.data]), frame_subsample=lambda tmc: n)[:args.episodes]
+    for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
         J = model.cfg.backbone.actions_per_segment
         errs, hold = [], []
         for e in eps:
-            pol, g = model.stream(e.instruction, 1), torch.Generator().manual_seed(0)
-            for k in range(min(e.latents.shape[0] - 1, args.segments)):
-                pol.observe(e.latents[k][None], None if k == 0 else e.actions[(k - 1) * J:k * J][None])
-                _, a, _ = pol.predict(generator=g)
+            for k, _, a in decisions(model, e, args.segments):
                 true = e.actions[k * J:(k + 1) * J].numpy()
                 errs.append(np.abs(a[0].numpy() - true)[:, :7].max())
                 hold.append(np.abs(true - e.actions[max(0, k * J - 1)].numpy())[:, :7].max())

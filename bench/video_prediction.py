@@ -18,7 +18,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import torch
 
 
 def main():
@@ -29,22 +28,13 @@ def main():
     ap.add_argument("--segments", type=int, default=40, help="decisions per episode, from its first frame")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale`")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    from pipeline.dataset import load_episodes, open_stores
-    from pipeline.training import load_model
+    from teacher_forced import checkpoints_on, decisions
 
-    for ck in args.ckpts:
-        model, preset, run, step = load_model(Path(ck))
-        n = run.frame_subsample[next(iter(run.frame_subsample))]
-        eps = load_episodes(open_stores([args.data]), frame_subsample=lambda tmc: n)[:args.episodes]
-        J = model.cfg.backbone.actions_per_segment
+    for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
         pred, copy, mean = [], [], []
         for e in eps:
-            pol, g = model.stream(e.instruction, 1), torch.Generator().manual_seed(0)
             avg = e.latents.mean(0)
-            for k in range(min(e.latents.shape[0] - 1, args.segments)):
-                pol.observe(e.latents[k][None], None if k == 0 else e.actions[(k - 1) * J:k * J][None])
-                lat, _, _ = pol.predict(generator=g, noise_scale=args.noise_scale)
+            for k, lat, _ in decisions(model, e, args.segments, noise_scale=args.noise_scale):
                 true = e.latents[k + 1]
                 pred.append(((lat[0] - true) ** 2).mean().item())
                 copy.append(((e.latents[k] - true) ** 2).mean().item())

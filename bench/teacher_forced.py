@@ -1,0 +1,32 @@
+"""Shared by the offline benches: checkpoints run on demonstrations, teacher-forced, one decision at a time.
+
+The streaming policy observes a demonstration's real latent frames and executed actions one segment at a time
+(as in closed loop, but never off the demonstration) and predicts after each observation.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+
+def checkpoints_on(data: str, ckpts, episodes: int):
+    """Per checkpoint dir: (name, model, step, the first `episodes` demonstrations of data at its frame rate)."""
+    from pipeline.dataset import load_episodes, open_stores
+    from pipeline.training import load_model
+
+    torch.set_num_threads(1)
+    for ck in ckpts:
+        model, _, run, step = load_model(Path(ck))
+        n = run.frame_subsample[next(iter(run.frame_subsample))]
+        yield ck, model, step, load_episodes(open_stores([data]), frame_subsample=lambda tmc: n)[:episodes]
+
+
+def decisions(model, episode, segments: int, **predict):
+    """Yield (k, latents, actions) of `StreamingPolicy.predict(**predict)` after real frame k, k < segments."""
+    J = model.cfg.backbone.actions_per_segment
+    pol, g = model.stream(episode.instruction, 1), torch.Generator().manual_seed(0)
+    for k in range(min(episode.latents.shape[0] - 1, segments)):
+        pol.observe(episode.latents[k][None], None if k == 0 else episode.actions[(k - 1) * J:k * J][None])
+        lat, act, _ = pol.predict(generator=g, **predict)
+        yield k, lat, act
