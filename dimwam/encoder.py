@@ -165,9 +165,19 @@ def _batches(frames, batch_size, generator):
             yield b.reshape(-1, *b.shape[-3:])  # (n V, H, W, 3)
 
 
+def detail_weights(x, weight: float):
+    """Per-pixel loss weights (n, 1, H, W) for images x (n, 3, H, W) in [-1, 1]: 1 + weight where a pixel differs
+    from its 5x5 neighbourhood mean (summed over RGB, saturating at 0.3): small objects and edges, the few
+    pixels of a block that a plain MSE can drop at no cost (bench/encoder_objects.py measures it)."""
+    detail = (x - F.avg_pool2d(x, 5, stride=1, padding=2, count_include_pad=False)).abs().sum(1, keepdim=True)
+    return 1 + weight * (detail / 0.3).clamp(max=1)
+
+
 def fit(model: ImageAutoencoder, frames, steps: int, *, batch_size: int = 32, lr: float = 2e-3, seed: int = 0,
-        calibration_frames: int = 2048, log=None, log_every: int = 100) -> dict:
+        calibration_frames: int = 2048, log=None, log_every: int = 100, detail_weight: float = 0.0) -> dict:
     """Fit the autoencoder by pixel MSE, then standardise its latents and freeze it.
+
+    detail_weight > 0 weights the MSE towards detailed pixels (`detail_weights`); 0, the default, is plain MSE.
 
     frames: a tensor/array (N, [V,] H, W, 3) uint8 (sampled with replacement), or an iterable yielding such
     batches (consumed one per step; it must last `steps` batches). log(step, loss) is called every log_every
@@ -194,7 +204,11 @@ def fit(model: ImageAutoencoder, frames, steps: int, *, batch_size: int = 32, lr
         while sum(b.shape[0] for b in recent[1:]) >= calibration_frames:
             recent.pop(0)
         x = model._to_input(batch)
-        loss = F.mse_loss(model.decoder(model._encode_raw(x)), x)
+        if detail_weight > 0:
+            w = detail_weights(x, detail_weight)
+            loss = (w * (model.decoder(model._encode_raw(x)) - x) ** 2).mean() / w.mean()
+        else:
+            loss = F.mse_loss(model.decoder(model._encode_raw(x)), x)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

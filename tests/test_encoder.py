@@ -95,3 +95,31 @@ def test_config_validation():
     with pytest.raises(ValueError, match="divisible"):
         EncoderConfig(image_size=36, widths=(8, 16, 16))
     assert EncoderConfig().latent_size == 8 and EncoderConfig(image_size=128).latent_size == 16
+
+
+def test_detail_weights_single_out_small_objects_and_the_weighted_fit_keeps_them_better():
+    from dimwam.encoder import detail_weights
+
+    x = torch.full((1, 3, 16, 16), -0.5)
+    x[:, :, 6:9, 6:9] = 0.8  # a 3 px block on a flat table
+    w = detail_weights(x, 20.0)
+    assert w.shape == (1, 1, 16, 16) and torch.all(w[..., :3, :3] == 1) and w[0, 0, 7, 7] > 10
+
+    g = torch.Generator().manual_seed(1)
+    frames = torch.full((256, 32, 32, 3), 200, dtype=torch.uint8)  # bright table, small dark blocks (the head view)
+    where = torch.randint(0, 29, (256, 2), generator=g)
+    for i, (r, c) in enumerate(where.tolist()):
+        frames[i, r:r + 3, c:c + 3] = torch.tensor([200, 120, 20], dtype=torch.uint8)
+    errors = []
+    for weight in (0.0, 20.0):
+        torch.manual_seed(0)
+        ae = ImageAutoencoder(CFG)
+        fit(ae, frames, steps=150, batch_size=32, lr=3e-3, detail_weight=weight)
+        with torch.no_grad():
+            rec = ae.decode(ae.encode(frames[:64]))
+        rec = torch.as_tensor(np.asarray(rec)).float()
+        block = torch.zeros(64, 32, 32, dtype=torch.bool)
+        for i, (r, c) in enumerate(where[:64].tolist()):
+            block[i, r:r + 3, c:c + 3] = True
+        errors.append(((rec - frames[:64].float()) ** 2)[block].mean().item())
+    assert errors[1] < 0.7 * errors[0], errors  # the weighted loss keeps the blocks
