@@ -2,9 +2,10 @@
 
     python bench/encoder_refit.py data/pbb --out data/encoders/detail20 --detail-weight 20 [--steps 600]
     python bench/encoder_objects.py data/pbb-heldout --encoder data/encoders/detail20
+    python bench/encoder_refit.py data/pbb --out data/encoders/c32 --detail-weight 0 --latent-channels 32
 
 Same frames (`pipeline.encode.fit_frames`), architecture and steps as `dimwam encode` on the default preset; only
-the loss differs (`dimwam.encoder.detail_weights`). Saved like a `dimwam encode` encoder, so `dimwam encode DIR
+the loss differs (`dimwam.encoder.detail_weights`), and optionally the number of latent channels. Saved like a `dimwam encode` encoder, so `dimwam encode DIR
 --encoder OUT --force` can use it.
 """
 from __future__ import annotations
@@ -23,6 +24,7 @@ def main():
     ap.add_argument("--detail-weight", type=float, default=20.0)
     ap.add_argument("--steps", type=int, default=None, help="default: what `dimwam encode` uses for the preset")
     ap.add_argument("--preset", default="default")
+    ap.add_argument("--latent-channels", type=int, default=None, help="default: the preset's")
     args = ap.parse_args()
     torch.set_num_threads(1)
     from dimwam.config import get_preset
@@ -33,12 +35,15 @@ def main():
 
     frames = fit_frames(open_stores(args.data, need_latents=False))
     steps = args.steps or FIT_STEPS.get(args.preset, FIT_STEPS["default"])
-    model = ImageAutoencoder(get_preset(args.preset).encoder)
+    from dataclasses import replace
+
+    cfg = get_preset(args.preset).encoder
+    model = ImageAutoencoder(replace(cfg, latent_channels=args.latent_channels or cfg.latent_channels))
     t = time.perf_counter()
     out = fit(model, frames, steps, detail_weight=args.detail_weight)
     save_encoder(model, Path(args.out), {"detail_weight": args.detail_weight})
     print(f"{args.out}: {steps} steps on {len(frames)} frames in {time.perf_counter() - t:.0f} s, "
-          f"PSNR {out['psnr']:.1f} dB (detail weight {args.detail_weight})")
+          f"PSNR {out['psnr']:.1f} dB (detail weight {args.detail_weight}, {model.cfg.latent_channels} latent channels)")
 
 
 if __name__ == "__main__":
