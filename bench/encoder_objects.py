@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -31,7 +30,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     from pipeline.artifacts import load_encoder
-    from pipeline.bag import BagReader
+    from pipeline.bag import BagReader, decode_image
 
     enc = load_encoder(Path(args.encoder or Path(args.data) / "encoder"))
     bags = sorted(p for p in (Path(args.data) / "bags").iterdir() if p.is_dir())
@@ -39,8 +38,7 @@ def main():
     for bag in bags:
         for topic, _, msg in BagReader(bag).messages():
             if topic.startswith("/camera/") and topic.endswith("/compressed"):
-                bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-                images.setdefault(topic.split("/")[2], []).append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                images.setdefault(topic.split("/")[2], []).append(decode_image(msg))
     for cam, ims in sorted(images.items()):
         pick = np.linspace(0, len(ims) - 1, min(args.frames, len(ims))).astype(int)
         x = np.stack([ims[i] for i in pick])  # (n, H, W, 3) uint8

@@ -5,13 +5,14 @@
     python bench/encoder_refit.py data/pbb --out data/encoders/c32 --detail-weight 0 --latent-channels 32
 
 Same frames (`pipeline.encode.fit_frames`), architecture and steps as `dimwam encode` on the default preset; only
-the loss differs (`dimwam.encoder.detail_weights`), and optionally the number of latent channels. Saved like a `dimwam encode` encoder, so `dimwam encode DIR
---encoder OUT --force` can use it.
+the loss differs (`dimwam.encoder.detail_weights`), and optionally the number of latent channels. Saved like a
+`dimwam encode` encoder, so `dimwam encode DIR --encoder OUT --force` can use it.
 """
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -35,8 +36,6 @@ def main():
 
     frames = fit_frames(open_stores(args.data, need_latents=False))
     steps = args.steps or FIT_STEPS.get(args.preset, FIT_STEPS["default"])
-    from dataclasses import replace
-
     cfg = get_preset(args.preset).encoder
     model = ImageAutoencoder(replace(cfg, latent_channels=args.latent_channels or cfg.latent_channels))
     t = time.perf_counter()

@@ -1,8 +1,8 @@
 """Throughput of the world action model on this machine (issue 5): training segments/s and streaming latency.
 
-Training: AdamW steps of `WorldActionModel.loss`, the models of a preset taking turns step by step on synthetic episodes shaped like the data (F frames, J = 4
-actions per frame), batch windows of S = objective.segments segments starting at frame F - S, so memory is written
-from frame 0 through F - 1 as in `dimwam train`. A "segment" is one (latent frame, action chunk) pair carrying
+Training: AdamW steps of `WorldActionModel.loss`, the models of a preset taking turns step by step, on synthetic
+episodes shaped like the data (F frames, J = 4 actions per frame), batch windows of S = objective.segments
+segments starting at frame F - S, so memory is written from frame 0 through F - 1 as in `dimwam train`. A "segment" is one (latent frame, action chunk) pair carrying
 loss; segments/s = batch x S / seconds per optimiser step (forward + backward + AdamW). The median of the timed
 steps is reported, after warm-up steps, because absolute times drift on shared machines; CPU-seconds per step
 (process time) are printed too: with --threads 1 they measure the work even when other jobs share the cores.

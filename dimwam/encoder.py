@@ -204,11 +204,12 @@ def fit(model: ImageAutoencoder, frames, steps: int, *, batch_size: int = 32, lr
         while sum(b.shape[0] for b in recent[1:]) >= calibration_frames:
             recent.pop(0)
         x = model._to_input(batch)
+        rec = model.decoder(model._encode_raw(x))
         if detail_weight > 0:
             w = detail_weights(x, detail_weight)
-            loss = (w * (model.decoder(model._encode_raw(x)) - x) ** 2).mean() / w.mean()
+            loss = (w * (rec - x) ** 2).mean() / w.mean()
         else:
-            loss = F.mse_loss(model.decoder(model._encode_raw(x)), x)
+            loss = F.mse_loss(rec, x)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -196,9 +196,10 @@ def write_events(state: MemoryState, candidates, t, tau=None, *, return_branch=F
     index, an int/float or a (B,) tensor; tau the decay of eq:merge_priority (default N - 1).
     Returns the new MemoryState in the candidates' dtype, and with return_branch also a (B, K) long tensor of
     `Branch` codes, with return_src also the (B, K, N) long slot map: new slot n holds pool entry src[..., n] of
-    [old slot 0, ..., old slot N-1, e_new, e_pq] (callers track where each event came from with it). All tests are evaluated for every bank at once and each bank's return path is one row of
-    `_return_paths`, so there is no Python loop over banks or slots; gradients reach the candidates through
-    row gathers and the weighted mean of eq:mass_merge.
+    [old slot 0, ..., old slot N-1, e_new, e_pq] (callers track where each event came from with it).
+    All tests are evaluated for every bank at once and each bank's return path is one row of `_return_paths`,
+    so there is no Python loop over banks or slots; gradients reach the candidates through row gathers and the
+    weighted mean of eq:mass_merge.
     """
     B, K, N, D = state.tokens.shape
     if candidates.shape != (B, K, D):

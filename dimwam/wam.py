@@ -188,7 +188,7 @@ class WorldActionModel(nn.Module):
 
         features (B, F, Lv, D): event features of frames 0..F-1; segments (B, S) long with i <= F: M_i holds the
         writes of frames 0..i-1. The loss at segment i reaches the writes of frames i-truncation .. i-1 only.
-        With `dedupe_memory`, the readout also names each token's event (`_event_ids`), so that the backbone
+        With `dedupe_memory`, the readout also names each token's event (`_EventIds`), so that the backbone
         projects every distinct event once instead of once per segment (same values and gradients).
         """
         dhem, trunc = self.dhem, self.cfg.objective.truncation
