@@ -111,6 +111,12 @@ def block_mask(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy, windo
     return (clean_to_clean | noisy_to_clean | noisy_to_noisy) & in_window
 
 
+def hide_history(q_action, q_noisy, k_action, k_noisy):
+    """What action-history dropout takes out of `block_mask`: (Lq, Lk) True where the key is a clean action token
+    (an executed action) and the query is not one. Inputs (L,) bool as in `block_mask`."""
+    return (k_action & ~k_noisy)[None, :] & ~(q_action & ~q_noisy)[:, None]
+
+
 def memory_mask(q_segment, q_noisy, m_segment, m_valid):
     """Memory visibility: a noisy query sees the valid memory tokens read for its own segment, a clean one none.
 

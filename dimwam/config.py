@@ -54,12 +54,16 @@ class ObjectiveConfig:
     segments: int = 30  # S: segments per training window, one transformer pass; = the window, so training sees
     # the context lengths inference sees
     skip_video_prob: float = 0.0  # noisy actions trained without their segment's video (Fast-WAM); 0 = LingBot-VA
+    # probability a training window hides its executed-action history (the clean action tokens) from every other
+    # token: against the "copycat" policy that continues its own motion and ignores the cameras (docs/design.md);
+    # 0 = LingBot-VA, not in the paper
+    action_history_dropout: float = 0.0
 
     def __post_init__(self):
         for name in ("lambda_div", "lambda_prog"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("noisy_history_p", "skip_video_prob"):
+        for name in ("noisy_history_p", "skip_video_prob", "action_history_dropout"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"ObjectiveConfig.{name} must be in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.kv_dropout < 1:

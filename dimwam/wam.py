@@ -34,6 +34,12 @@ Design choices (where the paper and DESIGN.md are silent):
   the later segments' tokens (it stays visible inside its own segment, so no query loses all its keys).
 - Fast-WAM option: with skip_video_prob > 0, the noisy actions of a segment sometimes do not see its clean video,
   which makes `predict(skip_video=True)` (no video denoising at test time) in distribution.
+- Action-history dropout (not in the paper; a deviation for from-scratch training on 50 demonstrations): with
+  action_history_dropout > 0, a training window sometimes hides its clean action tokens (the executed actions)
+  from every token but themselves, so the actions must come from what the cameras show; the streaming policy
+  runs the same way with `stream(..., action_history=False)`. Measured cause (bench/action_sensitivity.py):
+  without it the actions follow the executed-action history and ignore the frames (behaviour cloning's
+  "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
 - Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
   e.g. 1%/99% quantiles as LingBot-VA); `loss` takes raw actions and `StreamingPolicy` returns raw actions.
 - Loss reductions: video MSE averaged per frame, then over segments; action MSE averaged over the valid actions
@@ -47,7 +53,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, memory_mask, partition
+from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, hide_history, memory_mask, partition
 from dimwam.config import ModelConfig
 from dimwam.flow import add_noise, euler_sample, sample_sigma
 from dimwam.memory import DHEM, MemoryReadout, MemoryState, diversity_loss, progress_targets, write_events
@@ -241,7 +247,7 @@ class WorldActionModel(nn.Module):
 
     def denoise_window(self, frame, noisy_video, sigma_video, clean_video, clean_sigma, noisy_action, sigma_action,
                        clean_action, text, text_mask, memory: MemoryRead | None = None, clean_keep=None,
-                       hide_video=None, dense: bool = False):
+                       hide_video=None, hide_actions=None, dense: bool = False):
         """One transformer pass over [noisy video | clean video | noisy action | clean action] of S segments.
 
         frame (B, S) long: consecutive absolute segment indices (RoPE frame coordinates and pi_cur);
@@ -249,7 +255,9 @@ class WorldActionModel(nn.Module):
         noisy_action, clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
         memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
         [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or
-        None: these segments' noisy actions do not see their clean video (Fast-WAM training); dense: use the dense
+        None: these segments' noisy actions do not see their clean video (Fast-WAM training); hide_actions (B,) bool
+        or None: in these rows only the clean action tokens themselves see the clean action tokens (action-history
+        dropout, `hide_history`); dense: use the dense
         mask (the reference) instead of its exact `partition` (the fast path; tests check they agree).
         Returns the velocity predictions of the noisy tokens: video (B, S, V, C, h, w), actions (B, S, J, A).
         """
@@ -273,6 +281,8 @@ class WorldActionModel(nn.Module):
             own = ((tok.noisy & tok.action)[:, None] & (~tok.noisy & ~tok.action)[None, :]
                    & (tok.segment[:, None] == tok.segment[None, :]))  # (L, L)
             mask = mask & ~(own[None] & hide_video[:, tok.segment][:, :, None])
+        if hide_actions is not None:
+            mask = mask & ~(hide_history(tok.action, tok.noisy, tok.action, tok.noisy)[None] & hide_actions[:, None, None])
         mem, mmask = None, None
         if memory is not None:
             M = memory.tokens.shape[2]
@@ -341,13 +351,14 @@ class WorldActionModel(nn.Module):
         n_clean = S * (bc.tokens_per_frame + bc.actions_per_segment)
         keep = rand(B, n_clean) >= obj.kv_dropout if obj.kv_dropout > 0 else None
         hide = rand(B, S) < obj.skip_video_prob if obj.skip_video_prob > 0 else None
+        no_history = rand(B) < obj.action_history_dropout if obj.action_history_dropout > 0 else None
         text, text_mask = self.encode_instruction(batch[INSTRUCTION], B)
 
         mem = None
         if self.dhem is not None:  # memory from the episode's first frame, up to the window's last segment
             mem = self.memory_readouts(self.event_features(lat[:, :max(1, int(idx.max()))]), idx)
         vv, va = self.denoise_window(idx, add_noise(z, ev, sv), sv, clean_video, cs, add_noise(a, ea, sa), sa, a,
-                                     text, text_mask, mem, keep, hide)
+                                     text, text_mask, mem, keep, hide, no_history)
 
         n_seg = seg_valid.sum().clamp_min(1)
         l_video = ((vv - (ev - z)) ** 2).flatten(2).mean(-1)  # (B, S) per-frame MSE on the velocity
@@ -373,9 +384,14 @@ class WorldActionModel(nn.Module):
 
     # --- inference
 
-    def stream(self, instruction, batch: int = 1) -> "StreamingPolicy":
-        """A closed-loop policy for `batch` parallel episodes of one instruction (or B instructions)."""
-        return StreamingPolicy(self, instruction, batch)
+    def stream(self, instruction, batch: int = 1, action_history: bool | None = None) -> "StreamingPolicy":
+        """A closed-loop policy for `batch` parallel episodes of one instruction (or B instructions).
+
+        action_history: whether the predictions see the executed actions (False: as the windows that
+        action-history dropout hid in training); None = unless the model was trained with them always hidden."""
+        if action_history is None:
+            action_history = self.cfg.objective.action_history_dropout < 1
+        return StreamingPolicy(self, instruction, batch, action_history)
 
 
 class _CacheEntry(NamedTuple):
@@ -394,8 +410,8 @@ class StreamingPolicy:
     next J actions. Memory tokens condition the noisy tokens only and never enter the cache.
     """
 
-    def __init__(self, model: WorldActionModel, instruction, batch: int):
-        self.model, self.B = model, batch
+    def __init__(self, model: WorldActionModel, instruction, batch: int, action_history: bool = True):
+        self.model, self.B, self.action_history = model, batch, action_history
         self.cfg = model.cfg
         with torch.no_grad():
             self.text, self.text_mask = model.encode_instruction(instruction, batch)
@@ -434,6 +450,8 @@ class StreamingPolicy:
         kseg, kact = torch.cat([pseg, tok.segment]), torch.cat([pact, tok.action])
         knoisy = torch.cat([torch.zeros_like(pact), tok.noisy])
         mask = block_mask(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy, self.cfg.backbone.window)[None]
+        if not self.action_history:
+            mask = mask & ~hide_history(tok.action, tok.noisy, kact, knoisy)[None]
         mem_kv = None
         if memory is not None:
             readout, mem_kv = memory

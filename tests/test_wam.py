@@ -182,7 +182,7 @@ def test_deduplicated_memory_projections_have_the_same_values_and_gradients():
 # streaming == teacher-forced training forward
 
 
-def _teacher_forced(m, Z, blocks, noise_v, noise_a, hide_video=None):
+def _teacher_forced(m, Z, blocks, noise_v, noise_a, hide_video=None, hide_actions=None):
     """The training forward at sigma = 1 on given latents/actions/noise -> one-step predictions (latents, actions)."""
     B, F = Z.shape[:2]
     frame = torch.arange(F)[None].expand(B, F)
@@ -191,7 +191,7 @@ def _teacher_forced(m, Z, blocks, noise_v, noise_a, hide_video=None):
     with torch.no_grad():
         mem = m.memory_readouts(m.event_features(Z), frame) if m.dhem is not None else None
         vv, va = m.denoise_window(frame, noise_v, ones, Z, zeros, noise_a, ones, blocks, text, tmask, mem,
-                                  hide_video=hide_video)
+                                  hide_video=hide_video, hide_actions=hide_actions)
     return noise_v - vv, m.denormalize_actions(noise_a - va), mem  # x = e - v(e, 1): one Euler step from s = 1
 
 
@@ -242,6 +242,64 @@ def test_skip_video_equals_training_with_the_video_hidden_from_actions():
     _, pa, _ = _teacher_forced(m, real, blocks, torch.zeros_like(real), torch.stack(NA, 1),
                                hide_video=torch.ones(B, F, dtype=torch.bool))
     assert torch.allclose(pa[:, 1:], torch.stack(A, 1), atol=1e-4)
+
+
+def test_stream_without_action_history_equals_training_with_the_history_hidden():
+    """stream(action_history=False) is the training forward under action-history dropout, and its predictions do
+    not depend on the executed actions, while those of a stream with history do."""
+    m = _model()
+    B, F = 2, 6
+    real = _latents(B, F, seed=3)
+    runs = {}
+    for history, seed in ((False, 2), (False, 5), (True, 2), (True, 5)):
+        executed = torch.randn(F, B, 4, 8, generator=torch.Generator().manual_seed(seed))
+        g = torch.Generator().manual_seed(1)
+        policy = m.stream(TEXT, batch=B, action_history=history)
+        policy.observe(real[:, 0])
+        NV, NA, Z, A = [torch.zeros_like(real[:, 0])], [torch.zeros(B, 4, 8)], [real[:, 0]], []
+        for i in range(1, F):
+            z, a, ex = policy.predict(steps_video=1, steps_action=1, generator=g)
+            NV.append(ex["noise_video"]), NA.append(ex["noise_action"]), Z.append(z), A.append(a)
+            policy.observe(z, executed[i])
+        runs[history, seed] = torch.stack(A, 1)
+        if not history:
+            blocks = torch.cat([torch.zeros(B, 1, 4, 8), m.normalize_actions(executed[1:].transpose(0, 1))], 1)
+            pz, pa, _ = _teacher_forced(m, torch.stack(Z, 1), blocks, torch.stack(NV, 1), torch.stack(NA, 1),
+                                        hide_actions=torch.ones(B, dtype=torch.bool))
+            assert torch.allclose(pa[:, 1:], runs[history, seed], atol=1e-4)
+            assert torch.allclose(pz[:, 1:], torch.stack(Z, 1)[:, 1:], atol=1e-4)
+    assert torch.allclose(runs[False, 2], runs[False, 5], atol=1e-5)  # the executed actions are not seen
+    assert not torch.allclose(runs[True, 2], runs[True, 5], atol=1e-3)
+    assert m.stream(TEXT).action_history  # default: with history, unless trained with it always hidden
+    m.cfg = replace(m.cfg, objective=replace(m.cfg.objective, action_history_dropout=1.0))
+    assert not m.stream(TEXT).action_history
+
+
+def test_action_history_dropout_hides_the_executed_actions_in_training():
+    """loss() passes a per-window draw of action_history_dropout to denoise_window, where the hidden rows' outputs
+    do not depend on the clean (executed) actions, and the other rows' do."""
+    m = _model()
+    B, F = 8, 6
+    seen = []
+    real = m.denoise_window
+    m.denoise_window = lambda *a, **k: seen.append(a[13]) or real(*a, **k)
+    for p in (1.0, 0.5, 0.0):
+        m.cfg = replace(m.cfg, objective=replace(m.cfg.objective, action_history_dropout=p))
+        m.loss(_batch(B, F), generator=torch.Generator().manual_seed(0))
+    assert seen[0].all() and 0 < seen[1].sum() < B and seen[2] is None
+    m.denoise_window = real
+    frame = torch.arange(F)[None].expand(2, F)
+    z = _latents(2, F)
+    text, tmask = m.encode_instruction(TEXT, 2)
+    noise_a = torch.randn(2, F, 4, 8)
+    outs = []
+    for hist_seed in (0, 1):
+        clean_a = torch.randn(2, F, 4, 8, generator=torch.Generator().manual_seed(hist_seed))
+        with torch.no_grad():
+            outs.append(m.denoise_window(frame, z, torch.ones(2, F), z, torch.zeros(2, F), noise_a, torch.ones(2, F),
+                                         clean_a, text, tmask, hide_actions=torch.tensor([True, False])))
+    assert torch.allclose(outs[0][0][0], outs[1][0][0], atol=1e-5) and torch.allclose(outs[0][1][0], outs[1][1][0], atol=1e-5)
+    assert not torch.allclose(outs[0][1][1], outs[1][1][1], atol=1e-3)
 
 
 def test_noise_scale_scales_the_initial_noise_and_zero_is_deterministic():
