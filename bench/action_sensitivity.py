@@ -28,6 +28,8 @@ def main():
     ap.add_argument("ckpts", nargs="+")
     ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--segments", type=int, default=12, help="first segments: the reach of put_back_block")
+    ap.add_argument("--no-action-history", action="store_true", help="predict without the executed actions, as "
+                    "`dimwam replay --no-action-history` (models trained with action-history dropout)")
     args = ap.parse_args()
     from pipeline.dataset import open_stores
     from teacher_forced import checkpoints_on, decisions
@@ -54,7 +56,8 @@ def main():
             def run(lat_src, act_src):
                 mixed = type("E", (), {"instruction": a.instruction, "latents": lat_src.latents[:n + 1],
                                        "actions": act_src.actions})
-                return [act[0].numpy()[:, :7] for _, _, act in decisions(model, mixed, n)]
+                hist = False if args.no_action_history else None
+                return [act[0].numpy()[:, :7] for _, _, act in decisions(model, mixed, n, hist)]
 
             base, fr, hi = run(a, a), run(b, a), run(a, b)
             for k in range(n):
@@ -65,7 +68,7 @@ def main():
         g = np.mean(demo_gap)
         print(f"{ck} (step {step}): {len(pairs)} pairs x {args.segments} segments; demonstrations differ by "
               f"{g:.3f} rad per joint")
-        print(f"ratio {Path(ck).name}: swapped frames move the actions {np.mean(moved['frames']) / g:.2f}, "
+        print(f"ratio {Path(ck).name}{' without action history' if args.no_action_history else ''}: swapped frames move the actions {np.mean(moved['frames']) / g:.2f}, "
               f"swapped action history {np.mean(moved['history']) / g:.2f} (fractions of the demonstrations' gap)",
               flush=True)
 

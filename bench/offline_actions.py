@@ -22,6 +22,7 @@ def main():
     ap.add_argument("ckpts", nargs="+")
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--segments", type=int, default=60)
+    ap.add_argument("--no-action-history", action="store_true", help="as `dimwam replay --no-action-history`")
     args = ap.parse_args()
     from teacher_forced import checkpoints_on, decisions
 
@@ -29,7 +30,7 @@ def main():
         J = model.cfg.backbone.actions_per_segment
         errs, hold = [], []
         for e in eps:
-            for k, _, a in decisions(model, e, args.segments):
+            for k, _, a in decisions(model, e, args.segments, False if args.no_action_history else None):
                 true = e.actions[k * J:(k + 1) * J].numpy()
                 errs.append(np.abs(a[0].numpy() - true)[:, :7].max())
                 hold.append(np.abs(true - e.actions[max(0, k * J - 1)].numpy())[:, :7].max())

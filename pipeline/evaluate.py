@@ -34,11 +34,12 @@ class ReplayJob:
     max_steps: int | None = None  # cap on control steps; None: the task's horizon
     encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
     noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
+    action_history: bool | None = None  # the predictions see the executed actions; None: the model's default
 
     def sampling(self) -> dict:
         """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree."""
         return {"steps_video": self.steps_video, "steps_action": self.steps_action, "skip_video": self.skip_video,
-                "noise_scale": self.noise_scale}
+                "noise_scale": self.noise_scale, "action_history": self.action_history}
 
 
 def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
@@ -95,7 +96,7 @@ def replay_one(job: ReplayJob, cache: dict):
     env = cache["envs"][job.task]
     torch_threads()
     driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
-                          job.skip_video, seed=job.seed, noise_scale=job.noise_scale)
+                          job.skip_video, seed=job.seed, noise_scale=job.noise_scale, action_history=job.action_history)
     rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
@@ -113,9 +114,10 @@ def torch_threads():
 def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
              steps_video=None, steps_action=None, skip_video=False, write_bags=True,
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
-             encoder: Path | None = None, noise_scale: float = 1.0) -> list[dict]:
+             encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
-    `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own."""
+    `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own;
+    `action_history` False hides the executed actions from the predictions (`WorldActionModel.stream`)."""
     check_max_steps(max_steps)
     out.mkdir(parents=True, exist_ok=True)
     with exclusive(out):
@@ -126,7 +128,8 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
         for ckpt, name in zip(ckpts, names):
             for task in tasks:
                 job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, skip_video,
-                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale)
+                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale,
+                                action_history)
                 check_same_run(done, job, out)
                 for seed in seeds:
                     if (name, task, seed) in have:

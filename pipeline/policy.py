@@ -26,8 +26,9 @@ TOKENS_EVERY = 8  # decisions between /memory/tokens messages: tokens are K·N·
 
 class PolicyDriver:
     def __init__(self, model, encoder, instruction: str, steps_video=None, steps_action=None, skip_video=False,
-                 seed: int = 0, log_predictions: bool = True, noise_scale: float = 1.0):
+                 seed: int = 0, log_predictions: bool = True, noise_scale: float = 1.0, action_history=None):
         self.model, self.encoder, self.instruction = model, encoder, instruction
+        self.action_history = action_history  # None: the model's default (WorldActionModel.stream)
         self.steps_video, self.steps_action, self.skip_video = steps_video, steps_action, skip_video
         self.noise_scale = noise_scale
         self.J = model.cfg.backbone.actions_per_segment
@@ -37,7 +38,7 @@ class PolicyDriver:
     def start(self, env):
         self.env = env
         self.cams = list(env.config.cameras)
-        self.stream = self.model.stream(self.instruction, batch=1)
+        self.stream = self.model.stream(self.instruction, batch=1, action_history=self.action_history)
         self.gen = torch.Generator().manual_seed(self.seed)
         self.queue: list[np.ndarray] = []
         self.executed: list[np.ndarray] = []

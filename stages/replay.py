@@ -20,6 +20,9 @@ def replay(
     skip_video: bool = typer.Option(False, "--skip-video", help="Do not denoise the video at test time (Fast-WAM)."),
     noise_scale: float = typer.Option(1.0, "--noise-scale", help="Sampling temperature: the initial noise of the "
                                       "frame and the action chunk is multiplied by this (0: deterministic chunks)."),
+    action_history: Optional[bool] = typer.Option(None, "--action-history/--no-action-history", help="Whether the "
+                                                  "predictions see the executed actions (default: yes, unless the "
+                                                  "model was trained with model.objective.action_history_dropout=1)."),
     allow_other_task: bool = typer.Option(False, "--allow-other-task", help="Evaluate on tasks the checkpoint was not trained on."),
     encoder: Optional[Path] = typer.Option(None, "--encoder", help="Encoder dir, if it moved since training."),
     no_bags: bool = typer.Option(False, "--no-bags", help="Do not write rollout bags (faster)."),
@@ -64,7 +67,7 @@ def replay(
     try:
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
                             write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,
-                            noise_scale=noise_scale)
+                            noise_scale=noise_scale, action_history=action_history)
     finally:
         bar.close()
     # the tables cover every task these model names were evaluated on in OUT (one replay per task builds a

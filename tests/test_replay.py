@@ -265,6 +265,13 @@ def test_other_task_is_refused_unless_allowed_and_a_moved_encoder_is_named(run, 
     assert (o["task"], o["n_steps"], o["bag"]) == ("press_button", 8, None)
 
 
+def test_replay_without_action_history_records_it(run, cli, tmp_path):
+    proc = _replay(cli, run.mem, tmp_path / "o", "--max-steps", 8, "--no-bags", "--no-action-history")
+    assert proc.returncode == 0, proc.stderr
+    (o,) = _rollouts(tmp_path / "o")
+    assert o["action_history"] is False and o["n_steps"] == 8
+
+
 def test_one_out_builds_the_suite_table_and_refuses_mixed_runs(run, cli, user_error, tmp_path):
     """Replays of same-named models on another task into one OUT extend its tables (paper Table II: tasks as
     rows); a different checkpoint or sampling setting under a name already in OUT is refused, OUT untouched."""
@@ -281,6 +288,7 @@ def test_one_out_builds_the_suite_table_and_refuses_mixed_runs(run, cli, user_er
     shutil.copytree(run.mem, other)
     user_error(_replay(cli, other, out, "--max-steps", MAX_STEPS), "another checkpoint", "another --out")
     user_error(_replay(cli, run.mem, out, "--max-steps", MAX_STEPS, "--noise-scale", "0.5"), "noise_scale = 1.0")
+    user_error(_replay(cli, run.mem, out, "--max-steps", MAX_STEPS, "--no-action-history"), "action_history = None")
     user_error(cli("replay", run.mem, other, "--task", TASK, "-n", 1, "--out", tmp_path / "o2"), "names must differ")
     assert (out / "rollouts.jsonl").read_text() == before
 
