@@ -445,7 +445,8 @@ def test_override_sets_nested_fields_with_their_types_and_checks():
     for bad, needle in [("model.backbone.pach=2", "did you mean 'patch'"), ("train.lr=fast", "expected a float"),
                         ("train.steps=0", "steps must be >= 1"), ("model=1", "whole config"), ("oops", "PATH=VALUE"),
                         ("data.cameras=[\"head\"]", "number of data cameras"),  # Preset's cross-field check
-                        ("model.progress_head=1", "expected a bool")]:
+                        ("model.progress_head=1", "expected a bool"),
+                        ("model.objective.action_history_dropout=1.5", "must be in")]:
         with pytest.raises(PresetError, match=needle.replace("(", r"\(")):
             override(get_preset("default"), [bad])
     with pytest.raises(PresetError, match="no memory"):
