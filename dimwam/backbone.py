@@ -111,10 +111,21 @@ def block_mask(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy, windo
     return (clean_to_clean | noisy_to_clean | noisy_to_noisy) & in_window
 
 
-def hide_history(q_action, q_noisy, k_action, k_noisy):
+def hide_history(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy):
     """What action-history dropout takes out of `block_mask`: (Lq, Lk) True where the key is a clean action token
-    (an executed action) and the query is not one. Inputs (L,) bool as in `block_mask`."""
-    return (k_action & ~k_noisy)[None, :] & ~(q_action & ~q_noisy)[:, None]
+    (an executed action), except the latest executed action before a segment (the last clean action token of
+    segment q - 1), which the noisy tokens of segment q keep: the arm's commanded position, without the motion
+    that came before it. That token sees no other action (only itself and, as `block_mask` says, clean video),
+    so no history reaches it either. Inputs (L,) as in `block_mask`; a segment's clean action tokens must be
+    contiguous in the keys, in order (true of the training sequence and of the streaming cache)."""
+    ca = k_action & ~k_noisy
+    next_ca = torch.cat([ca[1:], ca.new_zeros(1)])
+    next_seg = torch.cat([k_segment[1:], k_segment.new_full((1,), -1)])
+    latest = ca & ~(next_ca & (next_seg == k_segment))  # the last clean action token of its segment
+    same = k_segment[None, :] == q_segment[:, None]
+    keep = latest[None, :] & ((q_noisy[:, None] & (k_segment[None, :] == q_segment[:, None] - 1))
+                              | ((q_action & ~q_noisy)[:, None] & same))
+    return ca[None, :] & ~keep
 
 
 def memory_mask(q_segment, q_noisy, m_segment, m_valid):

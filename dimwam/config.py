@@ -55,8 +55,8 @@ class ObjectiveConfig:
     # the context lengths inference sees
     skip_video_prob: float = 0.0  # noisy actions trained without their segment's video (Fast-WAM); 0 = LingBot-VA
     # probability a training window hides its executed-action history (the clean action tokens) from every other
-    # token: against the "copycat" policy that continues its own motion and ignores the cameras (docs/design.md);
-    # 0 = LingBot-VA, not in the paper
+    # token but the latest executed action: against the "copycat" policy that continues its own motion and ignores
+    # the cameras (docs/design.md); 0 = LingBot-VA, not in the paper
     action_history_dropout: float = 0.0
 
     def __post_init__(self):

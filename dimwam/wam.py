@@ -36,8 +36,9 @@ Design choices (where the paper and DESIGN.md are silent):
   which makes `predict(skip_video=True)` (no video denoising at test time) in distribution.
 - Action-history dropout (not in the paper; a deviation for from-scratch training on 50 demonstrations): with
   action_history_dropout > 0, a training window sometimes hides its clean action tokens (the executed actions)
-  from every token but themselves, so the actions must come from what the cameras show; the streaming policy
-  runs the same way with `stream(..., action_history=False)`. Measured cause (bench/action_sensitivity.py):
+  from every token but themselves, except the latest executed action before each segment (the arm's commanded
+  position, what a behaviour-cloning policy gets as proprioception), so the motion must come from what the
+  cameras show; the streaming policy runs the same way with `stream(..., action_history=False)`. Measured cause (bench/action_sensitivity.py):
   without it the actions follow the executed-action history and ignore the frames (behaviour cloning's
   "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
 - Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
@@ -256,8 +257,8 @@ class WorldActionModel(nn.Module):
         memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
         [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or
         None: these segments' noisy actions do not see their clean video (Fast-WAM training); hide_actions (B,) bool
-        or None: in these rows only the clean action tokens themselves see the clean action tokens (action-history
-        dropout, `hide_history`); dense: use the dense
+        or None: in these rows the clean action tokens are hidden but for each segment's latest executed action
+        (action-history dropout, `hide_history`); dense: use the dense
         mask (the reference) instead of its exact `partition` (the fast path; tests check they agree).
         Returns the velocity predictions of the noisy tokens: video (B, S, V, C, h, w), actions (B, S, J, A).
         """
@@ -282,7 +283,7 @@ class WorldActionModel(nn.Module):
                    & (tok.segment[:, None] == tok.segment[None, :]))  # (L, L)
             mask = mask & ~(own[None] & hide_video[:, tok.segment][:, :, None])
         if hide_actions is not None:
-            mask = mask & ~(hide_history(tok.action, tok.noisy, tok.action, tok.noisy)[None] & hide_actions[:, None, None])
+            mask = mask & ~(hide_history(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy)[None] & hide_actions[:, None, None])
         mem, mmask = None, None
         if memory is not None:
             M = memory.tokens.shape[2]
@@ -451,7 +452,7 @@ class StreamingPolicy:
         knoisy = torch.cat([torch.zeros_like(pact), tok.noisy])
         mask = block_mask(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy, self.cfg.backbone.window)[None]
         if not self.action_history:
-            mask = mask & ~hide_history(tok.action, tok.noisy, kact, knoisy)[None]
+            mask = mask & ~hide_history(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy)[None]
         mem_kv = None
         if memory is not None:
             readout, mem_kv = memory

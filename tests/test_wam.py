@@ -244,32 +244,44 @@ def test_skip_video_equals_training_with_the_video_hidden_from_actions():
     assert torch.allclose(pa[:, 1:], torch.stack(A, 1), atol=1e-4)
 
 
+def _histories(shape, seed=2):
+    """Executed-action chunks (..., J, A): a base, one that differs in all but each chunk's latest action, and one
+    that differs in the latest action only."""
+    base = torch.randn(shape, generator=torch.Generator().manual_seed(seed))
+    other = torch.randn(shape, generator=torch.Generator().manual_seed(seed + 1))
+    earlier, last = other.clone(), base.clone()
+    earlier[..., -1, :] = base[..., -1, :]
+    last[..., -1, :] = other[..., -1, :]
+    return {"base": base, "earlier": earlier, "last": last}
+
+
 def test_stream_without_action_history_equals_training_with_the_history_hidden():
-    """stream(action_history=False) is the training forward under action-history dropout, and its predictions do
-    not depend on the executed actions, while those of a stream with history do."""
+    """stream(action_history=False) is the training forward under action-history dropout; its predictions depend on
+    the latest executed action only, while those of a stream with history depend on the earlier ones too."""
     m = _model()
     B, F = 2, 6
     real = _latents(B, F, seed=3)
     runs = {}
-    for history, seed in ((False, 2), (False, 5), (True, 2), (True, 5)):
-        executed = torch.randn(F, B, 4, 8, generator=torch.Generator().manual_seed(seed))
-        g = torch.Generator().manual_seed(1)
-        policy = m.stream(TEXT, batch=B, action_history=history)
-        policy.observe(real[:, 0])
-        NV, NA, Z, A = [torch.zeros_like(real[:, 0])], [torch.zeros(B, 4, 8)], [real[:, 0]], []
-        for i in range(1, F):
-            z, a, ex = policy.predict(steps_video=1, steps_action=1, generator=g)
-            NV.append(ex["noise_video"]), NA.append(ex["noise_action"]), Z.append(z), A.append(a)
-            policy.observe(z, executed[i])
-        runs[history, seed] = torch.stack(A, 1)
-        if not history:
-            blocks = torch.cat([torch.zeros(B, 1, 4, 8), m.normalize_actions(executed[1:].transpose(0, 1))], 1)
-            pz, pa, _ = _teacher_forced(m, torch.stack(Z, 1), blocks, torch.stack(NV, 1), torch.stack(NA, 1),
-                                        hide_actions=torch.ones(B, dtype=torch.bool))
-            assert torch.allclose(pa[:, 1:], runs[history, seed], atol=1e-4)
-            assert torch.allclose(pz[:, 1:], torch.stack(Z, 1)[:, 1:], atol=1e-4)
-    assert torch.allclose(runs[False, 2], runs[False, 5], atol=1e-5)  # the executed actions are not seen
-    assert not torch.allclose(runs[True, 2], runs[True, 5], atol=1e-3)
+    for history in (False, True):
+        for name, executed in _histories((F, B, 4, 8)).items():
+            g = torch.Generator().manual_seed(1)
+            policy = m.stream(TEXT, batch=B, action_history=history)
+            policy.observe(real[:, 0])
+            NV, NA, Z, A = [torch.zeros_like(real[:, 0])], [torch.zeros(B, 4, 8)], [real[:, 0]], []
+            for i in range(1, F):
+                z, a, ex = policy.predict(steps_video=1, steps_action=1, generator=g)
+                NV.append(ex["noise_video"]), NA.append(ex["noise_action"]), Z.append(z), A.append(a)
+                policy.observe(z, executed[i])
+            runs[history, name] = torch.stack(A, 1)
+            if not history:
+                blocks = torch.cat([torch.zeros(B, 1, 4, 8), m.normalize_actions(executed[1:].transpose(0, 1))], 1)
+                pz, pa, _ = _teacher_forced(m, torch.stack(Z, 1), blocks, torch.stack(NV, 1), torch.stack(NA, 1),
+                                            hide_actions=torch.ones(B, dtype=torch.bool))
+                assert torch.allclose(pa[:, 1:], runs[history, name], atol=1e-4)
+                assert torch.allclose(pz[:, 1:], torch.stack(Z, 1)[:, 1:], atol=1e-4)
+    assert torch.allclose(runs[False, "base"], runs[False, "earlier"], atol=1e-5)  # only the latest action is seen
+    assert not torch.allclose(runs[False, "base"], runs[False, "last"], atol=1e-3)
+    assert not torch.allclose(runs[True, "base"], runs[True, "earlier"], atol=1e-3)
     assert m.stream(TEXT).action_history  # default: with history, unless trained with it always hidden
     m.cfg = replace(m.cfg, objective=replace(m.cfg.objective, action_history_dropout=1.0))
     assert not m.stream(TEXT).action_history
@@ -277,7 +289,7 @@ def test_stream_without_action_history_equals_training_with_the_history_hidden()
 
 def test_action_history_dropout_hides_the_executed_actions_in_training():
     """loss() passes a per-window draw of action_history_dropout to denoise_window, where the hidden rows' outputs
-    do not depend on the clean (executed) actions, and the other rows' do."""
+    depend on the latest executed action before each segment only, and the other rows' on all of them."""
     m = _model()
     B, F = 8, 6
     seen = []
@@ -292,14 +304,15 @@ def test_action_history_dropout_hides_the_executed_actions_in_training():
     z = _latents(2, F)
     text, tmask = m.encode_instruction(TEXT, 2)
     noise_a = torch.randn(2, F, 4, 8)
-    outs = []
-    for hist_seed in (0, 1):
-        clean_a = torch.randn(2, F, 4, 8, generator=torch.Generator().manual_seed(hist_seed))
+    outs = {}
+    for name, clean_a in _histories((2, F, 4, 8)).items():
         with torch.no_grad():
-            outs.append(m.denoise_window(frame, z, torch.ones(2, F), z, torch.zeros(2, F), noise_a, torch.ones(2, F),
-                                         clean_a, text, tmask, hide_actions=torch.tensor([True, False])))
-    assert torch.allclose(outs[0][0][0], outs[1][0][0], atol=1e-5) and torch.allclose(outs[0][1][0], outs[1][1][0], atol=1e-5)
-    assert not torch.allclose(outs[0][1][1], outs[1][1][1], atol=1e-3)
+            outs[name] = m.denoise_window(frame, z, torch.ones(2, F), z, torch.zeros(2, F), noise_a,
+                                          torch.ones(2, F), clean_a, text, tmask, hide_actions=torch.tensor([True, False]))
+    for k in (0, 1):  # video, actions
+        assert torch.allclose(outs["base"][k][0], outs["earlier"][k][0], atol=1e-5)  # hidden row
+        assert not torch.allclose(outs["base"][k][0], outs["last"][k][0], atol=1e-3)
+    assert not torch.allclose(outs["base"][1][1], outs["earlier"][1][1], atol=1e-3)  # row with history
 
 
 def test_noise_scale_scales_the_initial_noise_and_zero_is_deterministic():
