@@ -11,7 +11,9 @@ B's own action chunks (mean absolute joint difference, rad):
 - history: how far swapping the action history moves it.
 A policy that reaches for what it sees has a frames fraction near 1 in the reach; one that only continues its
 own motion (the "copycat" failure of behaviour cloning with action history) has frames near 0 and history near 1.
-The same numbers for a model that ignores both are 0, 0.
+The same numbers for a model that ignores both are 0, 0. Because swapping the frames keeps A's arm position, the
+frames' effect is also printed against the gap between the demonstrations' motions (each chunk minus the latest
+executed action): a policy that steers by the cameras moves its actions about that much.
 """
 from __future__ import annotations
 
@@ -48,7 +50,7 @@ def main():
                     break
         pairs = pairs[:args.pairs]
         moved = {"frames": [], "history": []}
-        demo_gap = []
+        demo_gap, motion_gap = [], []
         for i, j in pairs:
             a, b = eps[i], eps[j]
             n = min(args.segments, a.latents.shape[0] - 1, b.latents.shape[0] - 1)
@@ -63,6 +65,10 @@ def main():
             for k in range(n):
                 gap = np.abs(a.actions[k * J:(k + 1) * J, :7].numpy() - b.actions[k * J:(k + 1) * J, :7].numpy()).mean()
                 demo_gap.append(gap)
+                if k > 0:  # motion: the chunk relative to the latest executed action
+                    da = a.actions[k * J:(k + 1) * J, :7].numpy() - a.actions[k * J - 1, :7].numpy()
+                    db = b.actions[k * J:(k + 1) * J, :7].numpy() - b.actions[k * J - 1, :7].numpy()
+                    motion_gap.append(np.abs(da - db).mean())
                 moved["frames"].append(np.abs(fr[k] - base[k]).mean())
                 moved["history"].append(np.abs(hi[k] - base[k]).mean())
         g = np.mean(demo_gap)
@@ -71,6 +77,8 @@ def main():
         print(f"ratio {Path(ck).name}{' without action history' if args.no_action_history else ''}: swapped frames move the actions {np.mean(moved['frames']) / g:.2f}, "
               f"swapped action history {np.mean(moved['history']) / g:.2f} (fractions of the demonstrations' gap)",
               flush=True)
+        print(f"  the demonstrations' motions (chunk minus latest action) differ by {np.mean(motion_gap):.3f} rad; "
+              f"swapped frames move the actions {np.mean(moved['frames']) / np.mean(motion_gap):.2f} of that")
 
 
 if __name__ == "__main__":
