@@ -499,10 +499,12 @@ class StreamingPolicy:
         self.t += 1
 
     @torch.no_grad()
-    def predict(self, steps_video: int | None = None, steps_action: int | None = None, skip_video: bool = False,
+    def predict(self, steps_video: int | None = None, steps_action: int | None = None, skip_video: bool | None = None,
                 generator: torch.Generator | None = None, noise_scale: float = 1.0):
         """Imagine frame i and denoise the next J actions (eq:wam_conditioned_prediction).
 
+        skip_video: do not imagine frame i, the actions do not see it (Fast-WAM); None: skip when the model was trained
+        with skip_video_prob = 1, i.e. its actions never saw an imagined frame.
         Noise is drawn from `generator` (CPU), video first, then actions, each time (also when skip_video), and
         multiplied by `noise_scale` (the sampling temperature: 1 samples the learned distribution, 0 integrates
         from its centre, a deterministic chunk; the same draws are made whatever the scale).
@@ -513,6 +515,8 @@ class StreamingPolicy:
         m, c, fl, i = self.model, self.cfg.backbone, self.cfg.flow, self.t
         if i == 0:
             raise ValueError("observe() the first frame before predict()")
+        if skip_video is None:
+            skip_video = self.cfg.objective.skip_video_prob >= 1
         dev, B = self.device, self.B
         steps_video = fl.steps_video if steps_video is None else steps_video
         steps_action = fl.steps_action if steps_action is None else steps_action

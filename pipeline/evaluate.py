@@ -30,7 +30,7 @@ class ReplayJob:
     bag_path: str | None
     steps_video: int | None
     steps_action: int | None
-    skip_video: bool
+    skip_video: bool | None  # None: the model's default (skip when trained with skip_video_prob = 1)
     max_steps: int | None = None  # cap on control steps; None: the task's horizon
     encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
     noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
@@ -112,7 +112,7 @@ def torch_threads():
 
 
 def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
-             steps_video=None, steps_action=None, skip_video=False, write_bags=True,
+             steps_video=None, steps_action=None, skip_video=None, write_bags=True,
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
              encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.

@@ -25,7 +25,7 @@ TOKENS_EVERY = 8  # decisions between /memory/tokens messages: tokens are K·N·
 
 
 class PolicyDriver:
-    def __init__(self, model, encoder, instruction: str, steps_video=None, steps_action=None, skip_video=False,
+    def __init__(self, model, encoder, instruction: str, steps_video=None, steps_action=None, skip_video=None,
                  seed: int = 0, log_predictions: bool = True, noise_scale: float = 1.0, action_history=None):
         self.model, self.encoder, self.instruction = model, encoder, instruction
         self.action_history = action_history  # None: the model's default (WorldActionModel.stream)

@@ -17,7 +17,10 @@ def replay(
     workers: int = typer.Option(2, "--workers", "-w", help="Parallel rollout processes (0: in this process)."),
     steps_video: Optional[int] = typer.Option(None, "--steps-video", help="Euler steps for the imagined frame."),
     steps_action: Optional[int] = typer.Option(None, "--steps-action", help="Euler steps for the action chunk."),
-    skip_video: bool = typer.Option(False, "--skip-video", help="Do not denoise the video at test time (Fast-WAM)."),
+    skip_video: Optional[bool] = typer.Option(None, "--skip-video/--no-skip-video", help="Do not denoise the video at "
+                                              "test time, the actions do not see an imagined frame (Fast-WAM; "
+                                              "default: only for models trained with "
+                                              "model.objective.skip_video_prob=1)."),
     noise_scale: float = typer.Option(1.0, "--noise-scale", help="Sampling temperature: the initial noise of the "
                                       "frame and the action chunk is multiplied by this (0: deterministic chunks)."),
     action_history: Optional[bool] = typer.Option(None, "--action-history/--no-action-history", help="Whether the "

@@ -242,6 +242,14 @@ def test_skip_video_equals_training_with_the_video_hidden_from_actions():
     _, pa, _ = _teacher_forced(m, real, blocks, torch.zeros_like(real), torch.stack(NA, 1),
                                hide_video=torch.ones(B, F, dtype=torch.bool))
     assert torch.allclose(pa[:, 1:], torch.stack(A, 1), atol=1e-4)
+    # by default a stream imagines the frame, unless the model's actions never saw one in training
+    policy = m.stream(TEXT, batch=B)
+    policy.observe(real[:, 0])
+    assert policy.predict(steps_video=1, steps_action=1)[0] is not None
+    m.cfg = replace(m.cfg, objective=replace(m.cfg.objective, skip_video_prob=1.0))
+    policy = m.stream(TEXT, batch=B)
+    policy.observe(real[:, 0])
+    assert policy.predict(steps_video=1, steps_action=1)[0] is None
 
 
 def _histories(shape, seed=2):
