@@ -5,7 +5,8 @@
 For every bag under each directory (rollouts from `dimwam replay`, or demonstrations from `dimwam collect`) it
 reads /tf and /action and prints, per rollout: the smallest end-effector-to-object distance and when it
 happened, the step the gripper was first commanded closed (action[7] > 0), how far the object was ever lifted,
-the mean end-effector speed (m/step) over the first 40 steps, and the mean largest joint-target change per
+the mean end-effector speed (m/step) over the first 40 steps, whether the hand has moved towards the object's
+side of the table (y: the four put_back_block mats are two on each side) by step 40, and the mean largest joint-target change per
 step (rad) over the same steps: how fast the commanded targets move, forwards or back and forth, against
 how fast the hand actually travels. Then the means per directory. A policy that reaches and grasps like the demonstrations has a
 smallest distance near 0 and a close step near theirs.
@@ -40,6 +41,7 @@ def measures(bag: Path, obj: str) -> dict:
     closed = np.flatnonzero(act[:, 7] > 0)
     k = min(40, n - 1)
     return {"min_dist": float(d.min()), "at_step": int(d.argmin()),
+            "side": bool(np.sign(eef[k, 1] - eef[0, 1]) == np.sign(target[0, 1] - eef[0, 1])),
             "close_step": int(closed[0]) if closed.size else -1,
             "lift": float(target[:n, 2].max() - target[0, 2]),
             "speed": float(np.linalg.norm(np.diff(eef[:k + 1], axis=0), axis=1).mean()),
@@ -68,8 +70,10 @@ def main():
             print(f"{'mean of ' + str(len(rows)) + ' in ' + str(root):<40} " + " ".join(f"{mean[c]:>10.3f}" for c in cols))
             near = sum(r["min_dist"] < 0.04 for r in rows)
             lifted = sum(r["lift"] >= 0.05 for r in rows)
+            side = sum(r["side"] for r in rows)
             print(f"  {root}: hand within 4 cm of the object in {near}/{len(rows)}, object lifted >= 5 cm in "
-                  f"{lifted}/{len(rows)}")
+                  f"{lifted}/{len(rows)}, hand moved to the object's side of the table (y) by step 40 in "
+                  f"{side}/{len(rows)} (chance about half)")
         print()
 
 
