@@ -30,11 +30,11 @@ class ReplayJob:
     bag_path: str | None
     steps_video: int | None
     steps_action: int | None
-    skip_video: bool | None  # None: the model's default (skip when trained with skip_video_prob = 1)
+    skip_video: bool  # the actions see no imagined frame (`evaluate` resolves None per checkpoint)
     max_steps: int | None = None  # cap on control steps; None: the task's horizon
     encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
     noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
-    action_history: bool | None = None  # the predictions see the executed actions; None: the model's default
+    action_history: bool = True  # the predictions see the executed actions (`evaluate` resolves None per checkpoint)
 
     def sampling(self) -> dict:
         """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree."""
@@ -126,10 +126,10 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
         have = {(o["model"], o["task"], o["seed"]) for o in done}
         jobs = []
         for ckpt, name in zip(ckpts, names):
+            sv, ah = model_defaults(ckpt, skip_video, action_history)
             for task in tasks:
-                job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, skip_video,
-                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale,
-                                action_history)
+                job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, sv,
+                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale, ah)
                 check_same_run(done, job, out)
                 for seed in seeds:
                     if (name, task, seed) in have:
@@ -149,6 +149,20 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                 if on_rollout is not None:
                     on_rollout(info)
     return done
+
+
+def model_defaults(ckpt: Path, skip_video: bool | None, action_history: bool | None) -> tuple[bool, bool]:
+    """(skip_video, action_history) for a checkpoint: as given, or where None what its training implies
+    (`StreamingPolicy.predict` and `WorldActionModel.stream`): skip the imagined frame when the actions never saw
+    one (skip_video_prob = 1), no action history when it was always hidden (action_history_dropout = 1)."""
+    from pipeline.training import read_checkpoint_config
+
+    obj = read_checkpoint_config(ckpt)["preset"]["model"]["objective"]
+    if skip_video is None:
+        skip_video = obj.get("skip_video_prob", 0.0) >= 1
+    if action_history is None:
+        action_history = obj.get("action_history_dropout", 0.0) < 1
+    return skip_video, action_history
 
 
 def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:

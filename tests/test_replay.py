@@ -288,7 +288,7 @@ def test_one_out_builds_the_suite_table_and_refuses_mixed_runs(run, cli, user_er
     shutil.copytree(run.mem, other)
     user_error(_replay(cli, other, out, "--max-steps", MAX_STEPS), "another checkpoint", "another --out")
     user_error(_replay(cli, run.mem, out, "--max-steps", MAX_STEPS, "--noise-scale", "0.5"), "noise_scale = 1.0")
-    user_error(_replay(cli, run.mem, out, "--max-steps", MAX_STEPS, "--no-action-history"), "action_history = None")
+    user_error(_replay(cli, run.mem, out, "--max-steps", MAX_STEPS, "--no-action-history"), "action_history = True")
     user_error(cli("replay", run.mem, other, "--task", TASK, "-n", 1, "--out", tmp_path / "o2"), "names must differ")
     assert (out / "rollouts.jsonl").read_text() == before
 
@@ -448,3 +448,22 @@ def test_foxglove_layout_is_complete_and_every_path_resolves(run):
     plotted = {p["value"] for cfg in layout["configById"].values() for p in cfg.get("paths", [])}
     assert {f"/joint_states.position[{i}]" for i in range(7)} <= plotted and "/task/stage_index.data" in plotted
     assert any(p.startswith("/memory/bank_0/") for p in plotted) and any(p.startswith("/progress") for p in plotted)
+
+
+def test_model_defaults_follow_the_training_objective(tmp_path):
+    """Unset --skip-video / --action-history resolve per checkpoint from how it was trained."""
+    from pipeline.evaluate import model_defaults
+
+    def ckpt(name, **objective):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "weights.safetensors").write_bytes(b"")
+        (d / "config.json").write_text(json.dumps({"preset": {"model": {"objective": objective}}}))
+        return d
+
+    old = ckpt("old")  # written before these options existed
+    assert model_defaults(old, None, None) == (False, True)
+    policy = ckpt("policy", skip_video_prob=1.0, action_history_dropout=1.0)
+    assert model_defaults(policy, None, None) == (True, False)
+    assert model_defaults(policy, False, True) == (False, True)  # given values win
+    assert model_defaults(ckpt("half", skip_video_prob=0.5, action_history_dropout=0.5), None, None) == (False, True)
