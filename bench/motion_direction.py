@@ -23,6 +23,8 @@ def main():
     ap.add_argument("ckpts", nargs="+")
     ap.add_argument("--episodes", type=int, default=12)
     ap.add_argument("--segments", type=int, default=10)
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale` (0: the chunk "
+                    "integrated from the noise's centre)")
     args = ap.parse_args()
     from teacher_forced import checkpoints_on, decisions
 
@@ -30,7 +32,7 @@ def main():
         J = model.cfg.backbone.actions_per_segment
         pred, true = {}, {}
         for e in eps:
-            for k, _, a in decisions(model, e, args.segments):
+            for k, _, a in decisions(model, e, args.segments, noise_scale=args.noise_scale):
                 last = e.actions[k * J - 1, :7].numpy() if k else np.zeros(7, dtype=np.float32)
                 pred.setdefault(k, []).append(a[0].numpy()[-1, :7] - last)
                 true.setdefault(k, []).append(e.actions[(k + 1) * J - 1, :7].numpy() - last)
