@@ -73,6 +73,16 @@ class ObjectiveConfig:
         if self.segments < 2:
             raise ValueError(f"ObjectiveConfig.segments must be >= 2 (segment 0 carries no loss), got {self.segments}")
 
+    @property
+    def actions_see_history(self) -> bool:
+        """Inference default: the predictions see the executed actions unless training always hid them."""
+        return self.action_history_dropout < 1
+
+    @property
+    def actions_skip_video(self) -> bool:
+        """Inference default: no imagined frame when the actions never saw one in training."""
+        return self.skip_video_prob >= 1
+
 
 @dataclass(frozen=True)
 class ModelConfig:

@@ -35,12 +35,12 @@ Design choices (where the paper and DESIGN.md are silent):
 - Fast-WAM option: with skip_video_prob > 0, the noisy actions of a segment sometimes do not see its clean video,
   which makes `predict(skip_video=True)` (no video denoising at test time) in distribution.
 - Action-history dropout (not in the paper; a deviation for from-scratch training on 50 demonstrations): with
-  action_history_dropout > 0, a training window sometimes hides its clean action tokens (the executed actions)
-  from every token but themselves, except the latest executed action before each segment (the arm's commanded
-  position, what a behaviour-cloning policy gets as proprioception), so the motion must come from what the
-  cameras show; the streaming policy runs the same way with `stream(..., action_history=False)`. Measured cause (bench/action_sensitivity.py):
-  without it the actions follow the executed-action history and ignore the frames (behaviour cloning's
-  "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
+  action_history_dropout > 0, a training window sometimes hides its clean action tokens (the executed actions),
+  except the latest executed action before each segment (the arm's commanded position, what a behaviour-
+  cloning policy gets as proprioception; it sees no other action), so the motion must come from what the
+  cameras show; the streaming policy runs the same way with `stream(..., action_history=False)`. Measured
+  cause (bench/action_sensitivity.py): without it the actions follow the executed-action history and ignore
+  the frames (behaviour cloning's "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
 - Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
   e.g. 1%/99% quantiles as LingBot-VA); `loss` takes raw actions and `StreamingPolicy` returns raw actions.
 - Loss reductions: video MSE averaged per frame, then over segments; action MSE averaged over the valid actions
@@ -282,8 +282,9 @@ class WorldActionModel(nn.Module):
             own = ((tok.noisy & tok.action)[:, None] & (~tok.noisy & ~tok.action)[None, :]
                    & (tok.segment[:, None] == tok.segment[None, :]))  # (L, L)
             mask = mask & ~(own[None] & hide_video[:, tok.segment][:, :, None])
-        if hide_actions is not None:
-            mask = mask & ~(hide_history(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy)[None] & hide_actions[:, None, None])
+        if hide_actions is not None:  # action-history dropout, per row
+            hidden = hide_history(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy)  # (L, L)
+            mask = mask & ~(hidden[None] & hide_actions[:, None, None])
         mem, mmask = None, None
         if memory is not None:
             M = memory.tokens.shape[2]
@@ -391,7 +392,7 @@ class WorldActionModel(nn.Module):
         action_history: whether the predictions see the executed actions (False: as the windows that
         action-history dropout hid in training); None = unless the model was trained with them always hidden."""
         if action_history is None:
-            action_history = self.cfg.objective.action_history_dropout < 1
+            action_history = self.cfg.objective.actions_see_history
         return StreamingPolicy(self, instruction, batch, action_history)
 
 
@@ -503,8 +504,8 @@ class StreamingPolicy:
                 generator: torch.Generator | None = None, noise_scale: float = 1.0):
         """Imagine frame i and denoise the next J actions (eq:wam_conditioned_prediction).
 
-        skip_video: do not imagine frame i, the actions do not see it (Fast-WAM); None: skip when the model was trained
-        with skip_video_prob = 1, i.e. its actions never saw an imagined frame.
+        skip_video: do not imagine frame i, the actions do not see it (Fast-WAM); None: skip when the model was
+        trained with skip_video_prob = 1, i.e. its actions never saw an imagined frame.
         Noise is drawn from `generator` (CPU), video first, then actions, each time (also when skip_video), and
         multiplied by `noise_scale` (the sampling temperature: 1 samples the learned distribution, 0 integrates
         from its centre, a deterministic chunk; the same draws are made whatever the scale).
@@ -516,7 +517,7 @@ class StreamingPolicy:
         if i == 0:
             raise ValueError("observe() the first frame before predict()")
         if skip_video is None:
-            skip_video = self.cfg.objective.skip_video_prob >= 1
+            skip_video = self.cfg.objective.actions_skip_video
         dev, B = self.device, self.B
         steps_video = fl.steps_video if steps_video is None else steps_video
         steps_action = fl.steps_action if steps_action is None else steps_action

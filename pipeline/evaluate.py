@@ -155,14 +155,12 @@ def model_defaults(ckpt: Path, skip_video: bool | None, action_history: bool | N
     """(skip_video, action_history) for a checkpoint: as given, or where None what its training implies
     (`StreamingPolicy.predict` and `WorldActionModel.stream`): skip the imagined frame when the actions never saw
     one (skip_video_prob = 1), no action history when it was always hidden (action_history_dropout = 1)."""
+    from dimwam.config import ObjectiveConfig
     from pipeline.training import read_checkpoint_config
 
-    obj = read_checkpoint_config(ckpt)["preset"]["model"]["objective"]
-    if skip_video is None:
-        skip_video = obj.get("skip_video_prob", 0.0) >= 1
-    if action_history is None:
-        action_history = obj.get("action_history_dropout", 0.0) < 1
-    return skip_video, action_history
+    obj = ObjectiveConfig(**read_checkpoint_config(ckpt)["preset"]["model"]["objective"])  # older: defaults
+    return (obj.actions_skip_video if skip_video is None else skip_video,
+            obj.actions_see_history if action_history is None else action_history)
 
 
 def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:
