@@ -17,28 +17,23 @@ executed action): a policy that steers by the cameras moves its actions about th
 """
 from __future__ import annotations
 
-import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("data")
-    ap.add_argument("ckpts", nargs="+")
-    ap.add_argument("--pairs", type=int, default=4)
-    ap.add_argument("--segments", type=int, default=12, help="first segments: the reach of put_back_block")
-    ap.add_argument("--no-action-history", action="store_true", help="predict without the executed actions, as "
-                    "`dimwam replay --no-action-history` (models trained with action-history dropout)")
-    args = ap.parse_args()
     from pipeline.dataset import open_stores
-    from teacher_forced import checkpoints_on, decisions
+    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+
+    ap = parser(episodes=24, segments=12, segments_help="first segments: the reach of put_back_block")
+    ap.add_argument("--pairs", type=int, default=4, help="pairs, taken in order from the first --episodes")
+    args = ap.parse_args()
 
     value_of = {i["seed"]: i.get("value") for st in open_stores([args.data]) for i in st.infos()}
 
-    for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, 4 * args.pairs + 8):
+    for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
         J = model.cfg.backbone.actions_per_segment
         values = [value_of[e.seed] for e in eps]
         pairs, used = [], set()
@@ -56,10 +51,8 @@ def main():
             n = min(args.segments, a.latents.shape[0] - 1, b.latents.shape[0] - 1)
 
             def run(lat_src, act_src):
-                mixed = type("E", (), {"instruction": a.instruction, "latents": lat_src.latents[:n + 1],
-                                       "actions": act_src.actions})
-                hist = False if args.no_action_history else None
-                return [act[0].numpy()[:, :7] for _, _, act in decisions(model, mixed, n, hist)]
+                mixed = replace(a, latents=lat_src.latents[:n + 1], actions=act_src.actions)
+                return [act[0].numpy()[:, :7] for _, _, act in decisions(model, mixed, n, **predict_args(args))]
 
             base, fr, hi = run(a, a), run(b, a), run(a, b)
             for k in range(n):
@@ -74,7 +67,8 @@ def main():
         g = np.mean(demo_gap)
         print(f"{ck} (step {step}): {len(pairs)} pairs x {args.segments} segments; demonstrations differ by "
               f"{g:.3f} rad per joint")
-        print(f"ratio {Path(ck).name}{' without action history' if args.no_action_history else ''}: swapped frames move the actions {np.mean(moved['frames']) / g:.2f}, "
+        how = " without action history" if args.no_action_history else ""
+        print(f"ratio {Path(ck).name}{how}: swapped frames move the actions {np.mean(moved['frames']) / g:.2f}, "
               f"swapped action history {np.mean(moved['history']) / g:.2f} (fractions of the demonstrations' gap)",
               flush=True)
         print(f"  the demonstrations' motions (chunk minus latest action) differ by {np.mean(motion_gap):.3f} rad; "

@@ -54,6 +54,7 @@ def main():
     torch.set_num_threads(1)
     from pipeline.artifacts import load_encoder
     from pipeline.dataset import open_stores
+    from pipeline.tasks.put_back_block import MATS
 
     stores = open_stores(args.data, need_latents=False)
     images, groups, choice, pos, cams = [], [], [], [], None
@@ -66,7 +67,6 @@ def main():
             groups += [f"{s.path}:{e}"] * t
             choice += [info["value"]] * t
             if info["task"] == "put_back_block":
-                from pipeline.tasks.put_back_block import MATS
                 v = info["variant"]
                 pos += [np.array(MATS[v["start_mat"]]) + v["jitter"]] * t
     x = np.concatenate(images)  # (n, V, H, W, 3) uint8

@@ -12,27 +12,19 @@ Decision 0 sees only the first frame: there the cameras alone decide.
 """
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("data")
-    ap.add_argument("ckpts", nargs="+")
-    ap.add_argument("--episodes", type=int, default=12)
-    ap.add_argument("--segments", type=int, default=10)
-    ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale` (0: the chunk "
-                    "integrated from the noise's centre)")
-    args = ap.parse_args()
-    from teacher_forced import checkpoints_on, decisions
+    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+
+    args = parser(episodes=12, segments=10).parse_args()
 
     for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
         J = model.cfg.backbone.actions_per_segment
         pred, true = {}, {}
         for e in eps:
-            for k, _, a in decisions(model, e, args.segments, noise_scale=args.noise_scale):
+            for k, _, a in decisions(model, e, args.segments, **predict_args(args)):
                 last = e.actions[k * J - 1, :7].numpy() if k else np.zeros(7, dtype=np.float32)
                 pred.setdefault(k, []).append(a[0].numpy()[-1, :7] - last)
                 true.setdefault(k, []).append(e.actions[(k + 1) * J - 1, :7].numpy() - last)

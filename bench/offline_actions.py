@@ -10,27 +10,21 @@ executed action for the whole chunk. A ratio near 1 means the model has not lear
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("data")
-    ap.add_argument("ckpts", nargs="+")
-    ap.add_argument("--episodes", type=int, default=3)
-    ap.add_argument("--segments", type=int, default=60)
-    ap.add_argument("--no-action-history", action="store_true", help="as `dimwam replay --no-action-history`")
-    args = ap.parse_args()
-    from teacher_forced import checkpoints_on, decisions
+    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+
+    args = parser(episodes=3, segments=60).parse_args()
 
     for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
         J = model.cfg.backbone.actions_per_segment
         errs, hold = [], []
         for e in eps:
-            for k, _, a in decisions(model, e, args.segments, False if args.no_action_history else None):
+            for k, _, a in decisions(model, e, args.segments, **predict_args(args)):
                 true = e.actions[k * J:(k + 1) * J].numpy()
                 errs.append(np.abs(a[0].numpy() - true)[:, :7].max())
                 hold.append(np.abs(true - e.actions[max(0, k * J - 1)].numpy())[:, :7].max())

@@ -5,9 +5,29 @@ The streaming policy observes a demonstration's real latent frames and executed 
 """
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import torch
+
+
+def parser(episodes: int, segments: int, segments_help: str | None = None) -> argparse.ArgumentParser:
+    """The offline benches' shared arguments: DATA CKPTS..., --episodes, --segments, and how to predict
+    (--noise-scale, --no-action-history, as `dimwam replay`); `predict_args` turns them into `decisions` options."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("data")
+    ap.add_argument("ckpts", nargs="+")
+    ap.add_argument("--episodes", type=int, default=episodes)
+    ap.add_argument("--segments", type=int, default=segments, help=segments_help)
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale` (0: the chunk "
+                    "integrated from the noise's centre)")
+    ap.add_argument("--no-action-history", action="store_true", help="predict without the executed actions, as "
+                    "`dimwam replay --no-action-history` (models trained with action-history dropout)")
+    return ap
+
+
+def predict_args(args) -> dict:
+    return {"action_history": False if args.no_action_history else None, "noise_scale": args.noise_scale}
 
 
 def checkpoints_on(data: str, ckpts, episodes: int):

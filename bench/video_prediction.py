@@ -14,27 +14,21 @@ above 1 as "not clearly worse" and a ratio near episode-mean / copy-last as "ign
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("data")
-    ap.add_argument("ckpts", nargs="+")
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--segments", type=int, default=40, help="decisions per episode, from its first frame")
-    ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale`")
-    args = ap.parse_args()
-    from teacher_forced import checkpoints_on, decisions
+    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+
+    args = parser(episodes=2, segments=40, segments_help="decisions per episode, from its first frame").parse_args()
 
     for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
         pred, copy, mean = [], [], []
         for e in eps:
             avg = e.latents.mean(0)
-            for k, lat, _ in decisions(model, e, args.segments, noise_scale=args.noise_scale):
+            for k, lat, _ in decisions(model, e, args.segments, **predict_args(args)):
                 true = e.latents[k + 1]
                 pred.append(((lat[0] - true) ** 2).mean().item())
                 copy.append(((e.latents[k] - true) ** 2).mean().item())
