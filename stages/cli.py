@@ -36,9 +36,23 @@ def _register() -> None:
 _register()
 
 
+def _quiet_abandoned_reads() -> None:
+    """After a failed zarr read (a junk chunk), zarr leaves the read's sibling chunk tasks pending; when the
+    interpreter exits, asyncio logs "Task was destroyed but it is pending!" and the never-started coroutines
+    warn "coroutine 'concurrent_map.<locals>.run' was never awaited" (timing-dependent: seen about once in
+    ten loaded runs). Both would land below the one-line error; nothing is left to clean up, so silence them."""
+    import logging
+    import warnings
+
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
+    warnings.filterwarnings("ignore", message=r"Enable tracemalloc", category=RuntimeWarning)
+
+
 def main() -> None:
     try:
         app()
     except DimwamError as err:
+        _quiet_abandoned_reads()
         typer.echo(f"error: {err}", err=True)
         sys.exit(2)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 import typer
@@ -31,9 +30,6 @@ def info(
     except DimwamError:
         raise
     except Exception as exc:  # noqa: BLE001 - a junk chunk fails inside zarr's codecs with many exception types
-        # zarr leaves the failed read's sibling chunk tasks pending; at exit asyncio would log "Task was destroyed
-        # but it is pending!" below the one-line error
-        logging.getLogger("asyncio").setLevel(logging.CRITICAL)
         raise DimwamError(f"{store_path} is damaged: an array cannot be read ({type(exc).__name__}: {exc}); "
                           "re-create it with `dimwam collect`".replace("\n", " ")) from None
     if as_json:

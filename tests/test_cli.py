@@ -140,6 +140,28 @@ def test_info_on_a_garbage_directory(cli, user_error, tmp_path):
     user_error(cli("info", tmp_path), "not a zarr", "dimwam collect")
 
 
+def test_an_error_after_an_abandoned_zarr_read_stays_one_line(user_error):
+    """The timing-dependent tail of a junk-chunk read (issue 2, seen in CI): zarr's never-started chunk
+    coroutines warn at interpreter exit. Made deterministic here: a command leaves one such coroutine and raises."""
+    import subprocess
+    import sys
+
+    script = (
+        "import stages.cli as c\n"
+        "from pipeline.errors import DimwamError\n"
+        "async def run(): pass\n"
+        "LEFT = []\n"
+        "def app():\n"
+        "    LEFT.append(run())\n"
+        "    raise DimwamError('x is damaged; re-create it with `dimwam collect`')\n"
+        "c.app = app\n"
+        "c.main()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    user_error(proc, "damaged", "dimwam collect")
+
+
 @pytest.mark.parametrize("array", ["meta/episode_ends", "meta/info", "meta/seed", "data/frame_step"])
 def test_info_on_a_store_with_a_junk_chunk(cli, user_error, collected_copy, array):
     chunk = collected_copy / STORE_NAME / array / "c" / "0"
