@@ -102,6 +102,9 @@ class ModelConfig:
             raise ValueError("progress_head=True needs memory: the head reads the memory tokens (eq:progress_prediction)")
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """The optimisation loop (the stage `dimwam train` runs it)."""
@@ -112,6 +115,9 @@ class TrainConfig:
     grad_accum: int = 1  # micro-batches per optimiser step
     steps: int = 1500  # optimiser steps; ~33 epochs of 50 demonstrations in < 30 min on 2 cores (bench/train.py)
     warmup: int = 100  # linear learning-rate warm-up steps
+    # after the warm-up: "constant" (so far the default; the paper names no schedule) or "cosine", which decays
+    # the rate to 0 at the run's last step (the `--steps` given, else `steps`), as Diffusion Policy trains
+    lr_schedule: str = "constant"
     grad_clip: float = 1.0  # global gradient-norm clip (LingBot-VA clips at 2.0)
     seed: int = 0  # torch seed of the run
 
@@ -124,6 +130,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.warmup < 0:
             raise ValueError("TrainConfig.weight_decay and warmup must be >= 0")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
 
 @dataclass(frozen=True)

@@ -116,8 +116,15 @@ class RunInfo:
     frame_subsample: dict  # tmc -> input-frame stride used in training
 
 
-def lr_at(step: int, lr: float, warmup: int) -> float:
-    return lr * min(1.0, (step + 1) / warmup) if warmup > 0 else lr
+def lr_at(step: int, lr: float, warmup: int, schedule: str = "constant", total: int = 1) -> float:
+    """The rate of optimiser step `step` (0-based) of a `total`-step run: linear warm-up, then constant, or a
+    cosine from `lr` down to 0 at the last step."""
+    if warmup > 0 and step < warmup:
+        return lr * (step + 1) / warmup
+    if schedule == "cosine":
+        span = max(1, total - 1 - warmup)
+        return lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / span)))
+    return lr
 
 
 def save_checkpoint(path: Path, model, opt, step: int, preset, run: RunInfo, metrics: list[dict]) -> None:
@@ -184,7 +191,9 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
     start, metrics = 0, []
     if resume and (out / "weights.safetensors").exists():
         cfg = read_checkpoint_config(out)
-        then = {"preset": cfg["preset"], "encoder_id": cfg["run"]["encoder_id"], "datasets": sorted(cfg["run"]["datasets"])}
+        # through the dataclasses and back: a field added since (at its default) is no difference
+        then = {"preset": json.loads(json.dumps(config_to_dict(config_from_dict(type(preset), cfg["preset"])))),
+                "encoder_id": cfg["run"]["encoder_id"], "datasets": sorted(cfg["run"]["datasets"])}
         now = {"preset": json.loads(json.dumps(config_to_dict(preset))), "encoder_id": run.encoder_id,
                "datasets": sorted(run.datasets)}
         if then != now:
@@ -212,7 +221,7 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
         gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + step * 7919 + rank)
         torch.manual_seed(tc.seed * 1_000_003 + step * 7919 + rank)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, tc.lr, tc.warmup)
+            g["lr"] = lr_at(step, tc.lr, tc.warmup, tc.lr_schedule, total_steps)
         opt.zero_grad(set_to_none=True)
         sums: dict[str, float] = {}
         segs = 0

@@ -187,3 +187,41 @@ def test_set_changes_the_preset_and_is_recorded(encoded, tmp_path):
                               "--set", "train.lr=0.002"), "preset.model.backbone.patch: 1 -> 2", "--set")
     assert_user_error(run_cli("train", encoded, "--out", tmp_path / "x", "--preset", "debug", "--set",
                               "model.backbone.pach=1"), "did you mean 'patch'")
+
+
+def test_lr_schedules():
+    """Linear warm-up, then constant (the default) or a cosine down to 0 at the run's last step."""
+    from pipeline.training import lr_at
+
+    assert lr_at(0, 1.0, 10) == pytest.approx(0.1) and lr_at(9, 1.0, 10) == 1.0 and lr_at(500, 1.0, 10) == 1.0
+    cos = [lr_at(s, 1.0, 10, "cosine", 110) for s in range(110)]
+    assert cos[:10] == [lr_at(s, 1.0, 10) for s in range(10)]  # the warm-up is the same
+    assert cos[10] == 1.0 and cos[-1] == pytest.approx(0.0, abs=1e-12) and cos[59] > 0.5 > cos[60]  # half-way
+    assert all(a >= b for a, b in zip(cos[10:], cos[11:]))
+    with pytest.raises(ValueError, match="lr_schedule"):
+        from dimwam.config import TrainConfig
+
+        TrainConfig(lr_schedule="linear")
+
+
+def test_cosine_run_ends_at_zero_rate_and_old_checkpoints_resume(encoded, tmp_path):
+    """`--set train.lr_schedule=cosine` reaches rate 0 at the last step; a checkpoint written before a preset field
+    existed (its config.json lacks it) resumes, the missing field taking its default."""
+    from dataclasses import replace
+
+    from pipeline.training import train
+
+    preset, episodes, run = _prepare(encoded)
+    cosine = replace(preset, train=replace(preset.train, lr_schedule="cosine", warmup=1))
+    train(tmp_path / "cos", cosine, episodes, run, steps=3, checkpoint_every=100)
+    rows = [json.loads(ln) for ln in (tmp_path / "cos" / "metrics.jsonl").read_text().splitlines()]
+    lr = cosine.train.lr
+    assert [r["lr"] for r in rows] == pytest.approx([lr, lr, 0.0], abs=1e-12)  # warm-up, full rate, 0 at the end
+
+    old = tmp_path / "old"
+    train(old, preset, episodes, run, steps=1, checkpoint_every=100)
+    cfg = json.loads((old / "config.json").read_text())
+    del cfg["preset"]["train"]["lr_schedule"]
+    (old / "config.json").write_text(json.dumps(cfg))
+    train(old, preset, episodes, run, steps=2, resume=True, checkpoint_every=100)
+    assert json.loads((old / "config.json").read_text())["step"] == 2
