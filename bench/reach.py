@@ -39,8 +39,7 @@ def trace(bag: Path, obj: str):
     return np.array(eef), np.array(target), np.array(act)
 
 
-def measures(bag: Path, obj: str) -> dict:
-    eef, target, act = trace(bag, obj)
+def measures(eef, target, act) -> dict:
     n = min(len(eef), len(target))
     d = np.linalg.norm(eef[:n] - target[:n], axis=1)
     closed = np.flatnonzero(act[:, 7] > 0)
@@ -73,9 +72,8 @@ def mat_paths(demos: Path, obj: str) -> dict[int, np.ndarray]:
     return {m: np.mean(v, axis=0) for m, v in by_mat.items()}
 
 
-def on_own_path(bag: Path, obj: str, paths: dict[int, np.ndarray]) -> np.ndarray:
+def on_own_path(eef, target, paths: dict[int, np.ndarray]) -> np.ndarray:
     """Per PATH_STEPS step: is the hand nearest to its own block's mat path?"""
-    eef, target, _ = trace(bag, obj)
     mats = sorted(paths)
     nearest = [mats[int(np.argmin([np.linalg.norm(eef[s, :2] - paths[m][i]) for m in mats]))]
                for i, s in enumerate(PATH_STEPS)]
@@ -95,10 +93,13 @@ def main():
     cols = ("min_dist", "at_step", "close_step", "lift", "speed", "dq_target")
     print(f"{'bag':<40} " + " ".join(f"{c:>10}" for c in cols))
     for root in args.dirs:
-        rows = []
+        rows, own = [], []
         for bag in sorted(find_bags(root))[:args.first]:
-            m = measures(bag, args.object)
+            eef, target, act = trace(bag, args.object)
+            m = measures(eef, target, act)
             rows.append(m)
+            if paths:
+                own.append(on_own_path(eef, target, paths))
             print(f"{str(bag.relative_to(root))[-40:]:<40} " + " ".join(f"{m[c]:>10.3f}" if isinstance(m[c], float)
                                                                      else f"{m[c]:>10d}" for c in cols))
         if rows:
@@ -111,7 +112,7 @@ def main():
                   f"{lifted}/{len(rows)}, hand moved to the object's side of the table (y) by step 40 in "
                   f"{side}/{len(rows)} (chance about half)")
             if paths:
-                own = np.mean([on_own_path(b, args.object, paths) for b in sorted(find_bags(root))[:args.first]], axis=0)
+                own = np.mean(own, axis=0)
                 print(f"  {root}: on its block's mat path (of {len(paths)}) at steps "
                       + " ".join(f"{s}: {f:.2f}" for s, f in zip(PATH_STEPS, own)))
         print()

@@ -191,11 +191,13 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
     start, metrics = 0, []
     if resume and (out / "weights.safetensors").exists():
         cfg = read_checkpoint_config(out)
-        # through the dataclasses and back: a field added since (at its default) is no difference
-        then = {"preset": json.loads(json.dumps(config_to_dict(config_from_dict(type(preset), cfg["preset"])))),
-                "encoder_id": cfg["run"]["encoder_id"], "datasets": sorted(cfg["run"]["datasets"])}
-        now = {"preset": json.loads(json.dumps(config_to_dict(preset))), "encoder_id": run.encoder_id,
-               "datasets": sorted(run.datasets)}
+        def as_json(p):
+            return json.loads(json.dumps(config_to_dict(p)))
+
+        # the recorded preset goes through the dataclasses: a field added since (at its default) is no difference
+        then = {"preset": as_json(config_from_dict(type(preset), cfg["preset"])), "encoder_id": cfg["run"]["encoder_id"],
+                "datasets": sorted(cfg["run"]["datasets"])}
+        now = {"preset": as_json(preset), "encoder_id": run.encoder_id, "datasets": sorted(run.datasets)}
         if then != now:
             raise DimwamError(f"--resume: {out} was trained with other settings ({config_difference(then, now)}); "
                               "resume with the same options (--preset, --memory, --set) or train into a new --out")

@@ -46,7 +46,6 @@ def _quiet_abandoned_reads() -> None:
 
     logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
-    warnings.filterwarnings("ignore", message=r"Enable tracemalloc", category=RuntimeWarning)
 
 
 def main() -> None:
