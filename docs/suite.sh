@@ -10,7 +10,10 @@
 # Settings through the environment (defaults in brackets):
 #   EPISODES [50]   rollouts per task and model      CKPT [data/ckpt]   checkpoints: CKPT/TASK/{dimwam,lingbot-va}
 #   OUT [data/eval/suite]   evaluation dir           SET []   extra `dimwam train --set` assignments, e.g.
-#                                                             SET="model.backbone.patch=2" (for both models)
+#                                                             SET="model.backbone.patch=2" (for both models);
+#                                                             the settings of docs/results.md session 5:
+#                                                             SET="model.objective.action_history_dropout=1
+#                                                             model.objective.skip_video_prob=1 train.steps=6000"
 #   WORKERS [2]     rollout processes                LOGS [data/logs]   PRESET [default]
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
