@@ -156,9 +156,11 @@ def model_defaults(ckpt: Path, skip_video: bool | None, action_history: bool | N
     (`StreamingPolicy.predict` and `WorldActionModel.stream`): skip the imagined frame when the actions never saw
     one (skip_video_prob = 1), no action history when it was always hidden (action_history_dropout = 1)."""
     from dimwam.config import ObjectiveConfig
+    from pipeline.artifacts import config_from_dict
     from pipeline.training import read_checkpoint_config
 
-    obj = ObjectiveConfig(**read_checkpoint_config(ckpt)["preset"]["model"]["objective"])  # older: defaults
+    # fields missing from an older checkpoint take their defaults, as when the model itself is loaded
+    obj = config_from_dict(ObjectiveConfig, read_checkpoint_config(ckpt)["preset"]["model"]["objective"])
     return (obj.actions_skip_video if skip_video is None else skip_video,
             obj.actions_see_history if action_history is None else action_history)
 
