@@ -467,3 +467,46 @@ def test_model_defaults_follow_the_training_objective(tmp_path):
     assert model_defaults(policy, None, None) == (True, False)
     assert model_defaults(policy, False, True) == (False, True)  # given values win
     assert model_defaults(ckpt("half", skip_video_prob=0.5, action_history_dropout=0.5), None, None) == (False, True)
+
+
+# --- docs/suite.sh: the experiment's script ------------------------------------------------------------------
+
+def _suite(run, tmp_path, **env):
+    import os
+    import subprocess
+
+    data = tmp_path / "data"
+    data.mkdir(exist_ok=True)
+    if not (data / "pbb").exists():
+        (data / "pbb").symlink_to(run.data)  # suite.sh reads put_back_block from DATA/pbb
+    env = {"DATA": str(data), "CKPT": str(tmp_path / "ckpt"), "OUT": str(tmp_path / "eval"),
+           "LOGS": str(tmp_path / "logs"), "PRESET": "debug", "SET": "train.steps=1", "EPISODES": "1",
+           "WORKERS": "0", "REPLAY_ARGS": "--max-steps 8", **env}
+    return subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), TASK], capture_output=True, text=True,
+                          timeout=600, env={**os.environ, **env})
+
+
+def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
+    """MODELS picks configurations of the one implementation (the Table IV ablation among them); a rerun keeps
+    the finished trainings and rollouts."""
+    models = ["lingbot-va", "4x8", "8x12-noprog"]
+    proc = _suite(run, tmp_path, MODELS=" ".join(models))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    memory = {m: json.loads((tmp_path / "ckpt" / TASK / m / "config.json").read_text())["preset"]["model"]
+              for m in models}
+    assert memory["lingbot-va"]["memory"] is None
+    assert (memory["4x8"]["memory"]["banks"], memory["4x8"]["memory"]["slots"]) == (4, 8)
+    assert memory["8x12-noprog"]["memory"] is not None and memory["8x12-noprog"]["progress_head"] is False
+    table = (tmp_path / "eval" / "results.md").read_text()
+    assert all(f" {m} " in table.splitlines()[2] for m in models), table
+    logged = (tmp_path / "eval" / "rollouts.jsonl").read_text()
+    assert sorted(json.loads(x)["model"] for x in logged.splitlines()) == sorted(models)
+    again = _suite(run, tmp_path, MODELS=" ".join(models))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (tmp_path / "eval" / "rollouts.jsonl").read_text() == logged
+
+
+def test_suite_script_refuses_an_unknown_model(run, tmp_path):
+    proc = _suite(run, tmp_path, MODELS="dimwam 2x2")
+    assert proc.returncode == 2 and "unknown model '2x2'" in proc.stderr
+    assert not (tmp_path / "ckpt").exists()  # nothing was started
