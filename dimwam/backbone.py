@@ -111,21 +111,23 @@ def block_mask(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy, windo
     return (clean_to_clean | noisy_to_clean | noisy_to_noisy) & in_window
 
 
-def hide_history(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy):
+def hide_history(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy, keep: int = 1):
     """What action-history dropout takes out of `block_mask`: (Lq, Lk) True where the key is a clean action token
-    (an executed action), except the latest executed action before a segment (the last clean action token of
-    segment q - 1), which the noisy tokens of segment q keep: the arm's commanded position, without the motion
-    that came before it. That token sees no other action (only itself and, as `block_mask` says, clean video),
-    so no history reaches it either. Inputs (L,) as in `block_mask`; a segment's clean action tokens must be
-    contiguous in the keys, in order (true of the training sequence and of the streaming cache)."""
+    (an executed action), except the `keep` latest executed actions before a segment (the last `keep` clean action
+    tokens of segment q - 1), which the noisy tokens of segment q keep. keep = 1: the arm's commanded position,
+    without the motion that came before it; keep = J (actions_per_segment): the whole latest executed chunk, i.e.
+    the latest motion too. The kept tokens see no other action but each other (and, as `block_mask` says, clean
+    video), so no older history reaches them either. Inputs (L,) as in `block_mask`; a segment's clean action
+    tokens must be contiguous in the keys, in order (true of the training sequence and of the streaming cache)."""
     ca = k_action & ~k_noisy
-    next_ca = torch.cat([ca[1:], ca.new_zeros(1)])
-    next_seg = torch.cat([k_segment[1:], k_segment.new_full((1,), -1)])
-    latest = ca & ~(next_ca & (next_seg == k_segment))  # the last clean action token of its segment
+    n = ca.shape[0]
+    later = torch.arange(n, device=ca.device)[None, :] > torch.arange(n, device=ca.device)[:, None]
+    after = (ca[None, :] & later & (k_segment[None, :] == k_segment[:, None])).sum(1)  # later clean actions, same segment
+    latest = ca & (after < keep)  # the last `keep` clean action tokens of their segment
     same = k_segment[None, :] == q_segment[:, None]
-    keep = latest[None, :] & ((q_noisy[:, None] & (k_segment[None, :] == q_segment[:, None] - 1))
-                              | ((q_action & ~q_noisy)[:, None] & same))
-    return ca[None, :] & ~keep
+    keep_qk = latest[None, :] & ((q_noisy[:, None] & (k_segment[None, :] == q_segment[:, None] - 1))
+                                 | ((q_action & ~q_noisy)[:, None] & same))
+    return ca[None, :] & ~keep_qk
 
 
 def memory_mask(q_segment, q_noisy, m_segment, m_valid):

@@ -58,6 +58,10 @@ class ObjectiveConfig:
     # token but the latest executed action: against the "copycat" policy that continues its own motion and ignores
     # the cameras (docs/design.md); 0 = LingBot-VA, not in the paper
     action_history_dropout: float = 0.0
+    # executed actions a hidden history still shows: the latest `history_actions` of the previous segment (1: the
+    # commanded position only, as trained so far; actions_per_segment: the latest executed chunk, i.e. the motion
+    # too, so that a policy can tell the start of a hold from its end); not in the paper
+    history_actions: int = 1
 
     def __post_init__(self):
         for name in ("lambda_div", "lambda_prog"):
@@ -70,6 +74,8 @@ class ObjectiveConfig:
             raise ValueError(f"ObjectiveConfig.kv_dropout must be in [0, 1), got {self.kv_dropout}")
         if self.truncation < 1:
             raise ValueError(f"ObjectiveConfig.truncation must be >= 1, got {self.truncation}")
+        if self.history_actions < 1:
+            raise ValueError(f"ObjectiveConfig.history_actions must be >= 1, got {self.history_actions}")
         if self.segments < 2:
             raise ValueError(f"ObjectiveConfig.segments must be >= 2 (segment 0 carries no loss), got {self.segments}")
 
@@ -98,6 +104,10 @@ class ModelConfig:
         if self.memory is not None and self.memory.dim != self.backbone.d_model:
             raise ValueError(f"memory.dim ({self.memory.dim}) must equal backbone.d_model ({self.backbone.d_model}): "
                              "memory tokens are read into the backbone's attention")
+        if self.objective.history_actions > self.backbone.actions_per_segment:
+            raise ValueError(f"objective.history_actions ({self.objective.history_actions}) must be <= "
+                             f"backbone.actions_per_segment ({self.backbone.actions_per_segment}): it keeps actions "
+                             "of the latest executed chunk")
         if self.memory is None and self.progress_head:
             raise ValueError("progress_head=True needs memory: the head reads the memory tokens (eq:progress_prediction)")
 

@@ -38,7 +38,8 @@ Design choices (where the paper and DESIGN.md are silent):
   action_history_dropout > 0, a training window sometimes hides its clean action tokens (the executed actions),
   except the latest executed action before each segment (the arm's commanded position, what a behaviour-
   cloning policy gets as proprioception; it sees no other action), so the motion must come from what the
-  cameras show; the streaming policy runs the same way with `stream(..., action_history=False)`. Measured
+  cameras show (objective.history_actions > 1 keeps that many latest executed actions, up to the whole latest
+  chunk: the latest motion as well as the position); the streaming policy runs the same way with `stream(..., action_history=False)`. Measured
   cause (bench/action_sensitivity.py): without it the actions follow the executed-action history and ignore
   the frames (behaviour cloning's "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
 - Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
@@ -283,7 +284,8 @@ class WorldActionModel(nn.Module):
                    & (tok.segment[:, None] == tok.segment[None, :]))  # (L, L)
             mask = mask & ~(own[None] & hide_video[:, tok.segment][:, :, None])
         if hide_actions is not None:  # action-history dropout, per row
-            hidden = hide_history(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy)  # (L, L)
+            hidden = hide_history(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy,
+                                  self.cfg.objective.history_actions)  # (L, L)
             mask = mask & ~(hidden[None] & hide_actions[:, None, None])
         mem, mmask = None, None
         if memory is not None:
@@ -453,7 +455,8 @@ class StreamingPolicy:
         knoisy = torch.cat([torch.zeros_like(pact), tok.noisy])
         mask = block_mask(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy, self.cfg.backbone.window)[None]
         if not self.action_history:
-            mask = mask & ~hide_history(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy)[None]
+            mask = mask & ~hide_history(tok.segment, tok.action, tok.noisy, kseg, kact, knoisy,
+                                        self.cfg.objective.history_actions)[None]
         mem_kv = None
         if memory is not None:
             readout, mem_kv = memory

@@ -252,26 +252,29 @@ def test_skip_video_equals_training_with_the_video_hidden_from_actions():
     assert policy.predict(steps_video=1, steps_action=1)[0] is None
 
 
-def _histories(shape, seed=2):
-    """Executed-action chunks (..., J, A): a base, one that differs in all but each chunk's latest action, and one
-    that differs in the latest action only."""
+def _histories(shape, seed=2, keep=1):
+    """Executed-action chunks (..., J, A): a base, one that differs in all but each chunk's `keep` latest actions,
+    and one that differs in the earliest of those `keep` only (the latest action for keep = 1)."""
     base = torch.randn(shape, generator=torch.Generator().manual_seed(seed))
     other = torch.randn(shape, generator=torch.Generator().manual_seed(seed + 1))
     earlier, last = other.clone(), base.clone()
-    earlier[..., -1, :] = base[..., -1, :]
-    last[..., -1, :] = other[..., -1, :]
+    earlier[..., -keep:, :] = base[..., -keep:, :]
+    last[..., -keep, :] = other[..., -keep, :]
     return {"base": base, "earlier": earlier, "last": last}
 
 
-def test_stream_without_action_history_equals_training_with_the_history_hidden():
+@pytest.mark.parametrize("keep", [1, 2])
+def test_stream_without_action_history_equals_training_with_the_history_hidden(keep):
     """stream(action_history=False) is the training forward under action-history dropout; its predictions depend on
-    the latest executed action only, while those of a stream with history depend on the earlier ones too."""
+    the `keep` latest executed actions only (objective.history_actions), while those of a stream with history
+    depend on the earlier ones too."""
     m = _model()
+    m.cfg = replace(m.cfg, objective=replace(m.cfg.objective, history_actions=keep))
     B, F = 2, 6
     real = _latents(B, F, seed=3)
     runs = {}
     for history in (False, True):
-        for name, executed in _histories((F, B, 4, 8)).items():
+        for name, executed in _histories((F, B, 4, 8), keep=keep).items():
             g = torch.Generator().manual_seed(1)
             policy = m.stream(TEXT, batch=B, action_history=history)
             policy.observe(real[:, 0])
@@ -287,7 +290,7 @@ def test_stream_without_action_history_equals_training_with_the_history_hidden()
                                             hide_actions=torch.ones(B, dtype=torch.bool))
                 assert torch.allclose(pa[:, 1:], runs[history, name], atol=1e-4)
                 assert torch.allclose(pz[:, 1:], torch.stack(Z, 1)[:, 1:], atol=1e-4)
-    assert torch.allclose(runs[False, "base"], runs[False, "earlier"], atol=1e-5)  # only the latest action is seen
+    assert torch.allclose(runs[False, "base"], runs[False, "earlier"], atol=1e-5)  # only the `keep` latest actions are seen
     assert not torch.allclose(runs[False, "base"], runs[False, "last"], atol=1e-3)
     assert not torch.allclose(runs[True, "base"], runs[True, "earlier"], atol=1e-3)
     assert m.stream(TEXT).action_history  # default: with history, unless trained with it always hidden
@@ -467,7 +470,9 @@ def test_override_sets_nested_fields_with_their_types_and_checks():
                         ("train.steps=0", "steps must be >= 1"), ("model=1", "whole config"), ("oops", "PATH=VALUE"),
                         ("data.cameras=[\"head\"]", "number of data cameras"),  # Preset's cross-field check
                         ("model.progress_head=1", "expected a bool"),
-                        ("model.objective.action_history_dropout=1.5", "must be in")]:
+                        ("model.objective.action_history_dropout=1.5", "must be in"),
+                        ("model.objective.history_actions=0", "history_actions must be >= 1"),
+                        ("model.objective.history_actions=5", "must be <= backbone.actions_per_segment")]:
         with pytest.raises(PresetError, match=needle.replace("(", r"\(")):
             override(get_preset("default"), [bad])
     with pytest.raises(PresetError, match="no memory"):
