@@ -24,19 +24,26 @@ from pathlib import Path
 import numpy as np
 
 
-def trace(bag: Path, obj: str):
+def poses(bag: Path, frames: tuple[str, ...]):
+    """Positions (T, 3) per /tf child frame in `frames`, at the steps where all of them are known, and the
+    actions (T', 8) from /action."""
     from pipeline.bag import BagReader, decode_array
 
-    eef, target, act = [], [], []
+    pos, act = {f: [] for f in frames}, []
     for topic, _, msg in BagReader(bag).messages(["/tf", "/action"]):
         if topic == "/action":
             act.append(decode_array(msg)[0])
             continue
-        poses = {tr.child_frame_id: tr.transform.translation for tr in msg.transforms}
-        if "eef" in poses and obj in poses:
-            eef.append([poses["eef"].x, poses["eef"].y, poses["eef"].z])
-            target.append([poses[obj].x, poses[obj].y, poses[obj].z])
-    return np.array(eef), np.array(target), np.array(act)
+        got = {tr.child_frame_id: tr.transform.translation for tr in msg.transforms}
+        if all(f in got for f in frames):
+            for f in frames:
+                pos[f].append([got[f].x, got[f].y, got[f].z])
+    return {f: np.array(v) for f, v in pos.items()}, np.array(act)
+
+
+def trace(bag: Path, obj: str):
+    p, act = poses(bag, ("eef", obj))
+    return p["eef"], p[obj], act
 
 
 def measures(eef, target, act) -> dict:
