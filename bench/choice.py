@@ -57,9 +57,12 @@ def main():
     from pipeline.bag import find_bags
 
     for root in args.dirs:
-        rows = [attempt(b) for b in sorted(find_bags(root))[:args.first]]
+        from pipeline.bag import BagReader
+
+        bags = [b for b in sorted(find_bags(root)) if BagReader(b).metadata.get("task") == "observe_and_pick_up"]
+        rows = [attempt(b) for b in bags[:args.first]]  # (an OUT of `dimwam replay` may hold other tasks too)
         if not rows:
-            print(f"{root}: no bags")
+            print(f"{root}: no observe_and_pick_up bags")
             continue
         tried = [r for r in rows if r["choice"] is not None]
         right = sum(r["choice"] == r["target"] for r in tried)
