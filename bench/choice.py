@@ -6,8 +6,8 @@
 block and then misses the grasp has no choice at all. This measures the attempt instead: the first step after
 the cue is hidden at which the hand comes down to grasp height (below APPROACH_Z above the table) within
 NEAR (x, y) of a candidate; that candidate is the attempted choice, right when it is the one of the shown
-colour (the episode's `variant.target_slot`; chance 1/3). Printed per directory (rollouts, or demonstrations
-from `dimwam collect` as the reference): how many rollouts attempted, how many of those were right, when the
+colour (the episode's `variant.target_slot`; chance 1/3). Printed, as a markdown table row per directory (rollouts, or
+demonstrations from `dimwam collect` as the reference): how many rollouts attempted, how many of those were right, when the
 hand first left its waiting pose and when it came down (control steps; the demonstrations wait at a ready pose
 until the cue has left the model's window), and how many moved while the cue was shown (an RMBench failure).
 """
@@ -56,24 +56,24 @@ def main():
     args = ap.parse_args()
     from pipeline.bag import find_bags
 
+    print("| bags | came down at a candidate | the shown one (of attempts; chance 0.33) | left the waiting pose, "
+          "median step | came down, median step | moved while the target was shown |")
+    print("|---|---|---|---|---|---|")
     for root in args.dirs:
         from pipeline.bag import BagReader
 
         bags = [b for b in sorted(find_bags(root)) if BagReader(b).metadata.get("task") == "observe_and_pick_up"]
         rows = [attempt(b) for b in bags[:args.first]]  # (an OUT of `dimwam replay` may hold other tasks too)
         if not rows:
-            print(f"{root}: no observe_and_pick_up bags")
+            print(f"| {root} | no observe_and_pick_up bags | | | | |")
             continue
         tried = [r for r in rows if r["choice"] is not None]
         right = sum(r["choice"] == r["target"] for r in tried)
         left = [r["left_step"] for r in rows if r["left_step"] >= 0]
         down = [r["down_step"] for r in tried]
-        print(f"{root}: {len(rows)} rollouts; came down at a candidate in {len(tried)}, the shown one in {right} "
-              f"({right / max(1, len(tried)):.2f} of attempts, chance 0.33; {right}/{len(rows)} of all); "
-              f"left the waiting pose in {len(left)} (median step {np.median(left) if left else float('nan'):.0f}), "
-              f"came down at median step {np.median(down) if down else float('nan'):.0f}; moved while the cue was "
-              f"shown in {sum(r['moved_early'] for r in rows)}")
-
+        med = lambda v: f"{np.median(v):.0f}" if v else "—"  # noqa: E731
+        print(f"| {root} | {len(tried)}/{len(rows)} | {right} ({right / max(1, len(tried)):.2f}) | {med(left)} "
+              f"({len(left)} left) | {med(down)} | {sum(r['moved_early'] for r in rows)}/{len(rows)} |")
 
 if __name__ == "__main__":
     main()
