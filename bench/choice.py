@@ -25,12 +25,15 @@ NEAR = 0.05  # m in (x, y) from a candidate's centre (the slots are 15 cm apart)
 LEFT = 0.03  # m from the waiting pose: the hand has set off
 
 
-def attempt(bag: Path) -> dict:
+def attempt(bag: Path) -> dict | None:
+    """The attempt of one observe_and_pick_up bag; None for a bag of another task (a replay OUT holds several)."""
     from pipeline.bag import BagReader
     from pipeline.tasks.base import TABLE_TOP_Z
     from pipeline.tasks.observe_and_pick_up import CUE_STEPS, SLOTS, STILL_TOL
 
     meta = BagReader(bag).metadata
+    if meta.get("task") != "observe_and_pick_up":
+        return None
     frames = tuple(f"cand{i}" for i in range(len(SLOTS)))
     p, _ = poses(bag, ("eef",) + frames)
     eef = p["eef"]
@@ -60,10 +63,7 @@ def main():
           "median step | came down, median step | moved while the target was shown |")
     print("|---|---|---|---|---|---|")
     for root in args.dirs:
-        from pipeline.bag import BagReader
-
-        bags = [b for b in sorted(find_bags(root)) if BagReader(b).metadata.get("task") == "observe_and_pick_up"]
-        rows = [attempt(b) for b in bags[:args.first]]  # (an OUT of `dimwam replay` may hold other tasks too)
+        rows = [r for r in map(attempt, sorted(find_bags(root))) if r is not None][:args.first]
         if not rows:
             print(f"| {root} | no observe_and_pick_up bags | | | | |")
             continue
@@ -74,6 +74,7 @@ def main():
         med = lambda v: f"{np.median(v):.0f}" if v else "—"  # noqa: E731
         print(f"| {root} | {len(tried)}/{len(rows)} | {right} ({right / max(1, len(tried)):.2f}) | {med(left)} "
               f"({len(left)} left) | {med(down)} | {sum(r['moved_early'] for r in rows)}/{len(rows)} |")
+
 
 if __name__ == "__main__":
     main()

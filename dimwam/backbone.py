@@ -120,10 +120,11 @@ def hide_history(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy, kee
     video), so no older history reaches them either. Inputs (L,) as in `block_mask`; a segment's clean action
     tokens must be contiguous in the keys, in order (true of the training sequence and of the streaming cache)."""
     ca = k_action & ~k_noisy
-    n = ca.shape[0]
-    later = torch.arange(n, device=ca.device)[None, :] > torch.arange(n, device=ca.device)[:, None]
-    after = (ca[None, :] & later & (k_segment[None, :] == k_segment[:, None])).sum(1)  # later clean actions, same segment
-    latest = ca & (after < keep)  # the last `keep` clean action tokens of their segment
+    # a clean action token is among the last `keep` of its segment iff the key `keep` places on is not a clean
+    # action of the same segment (the run is contiguous)
+    ahead_ca = torch.cat([ca[keep:], ca.new_zeros(min(keep, ca.shape[0]))])
+    ahead_seg = torch.cat([k_segment[keep:], k_segment.new_full((min(keep, ca.shape[0]),), -1)])
+    latest = ca & ~(ahead_ca & (ahead_seg == k_segment))
     same = k_segment[None, :] == q_segment[:, None]
     keep_qk = latest[None, :] & ((q_noisy[:, None] & (k_segment[None, :] == q_segment[:, None] - 1))
                                  | ((q_action & ~q_noisy)[:, None] & same))

@@ -30,6 +30,7 @@ def test_choice_finds_the_demonstrations_pick(collected):
     p, act = reach.poses(bag, ("eef", f"cand{got['choice']}"))
     closed = int(np.flatnonzero(act[:, 7] > 0)[0])  # the expert closes its gripper on the block it came down at
     assert np.linalg.norm(p["eef"][closed, :2] - p[f"cand{got['choice']}"][closed, :2]) < choice.NEAR
+    assert choice.attempt(_bag(collected, "put_back_block")) is None  # other tasks' bags are skipped
 
 
 def test_reach_measures_a_demonstration(collected):
