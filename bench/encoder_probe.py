@@ -3,9 +3,10 @@
     python bench/encoder_probe.py data/pbb data/pbb-heldout --encoder data/pbb/encoder data/encoders/plain4000
 
 For every episode, the first --frames latent frames (before the arm has moved the block), one feature vector per
-frame; a ridge regression (closed form, lambda chosen on the training folds) to the memory variable's one-hot and,
-where the task has one, to the block's start position (mat centre + jitter). Cross-validated by episode
-(--folds), so near-identical frames of one episode never sit on both sides. Printed per feature set: the choice
+frame; a ridge regression (closed form, lambda chosen on the training folds) to the memory variable's one-hot (or,
+with --variable, another discrete field of the variant) and, where the task has one, to the block's start
+position (mat centre + jitter). Cross-validated by episode (--folds), so near-identical frames of one episode
+never sit on both sides. Printed per feature set: the choice
 accuracy against chance, and the position error (cm, root mean square) against predicting the mean position.
 The same probe on the raw pixels, average-pooled to the latents' grid and at full size, is the baseline measured
 in the same run: an encoder that keeps the block should come close to the pixels.
@@ -50,6 +51,8 @@ def main():
     ap.add_argument("--encoder", nargs="+", required=True, help="encoder dirs to compare")
     ap.add_argument("--frames", type=int, default=4, help="first latent frames per episode")
     ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--variable", help="probe this discrete field of the episode's variant instead of the memory "
+                    "variable, e.g. target_slot (observe_and_pick_up: where the shown colour stands)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     from pipeline.artifacts import load_encoder
@@ -65,7 +68,7 @@ def main():
             t = min(args.frames, fs.stop - fs.start)
             images.append(np.stack([s.read(f"image_{c}", fs.start, fs.start + t) for c in cams], 1))  # (t, V, H, W, 3)
             groups += [f"{s.path}:{e}"] * t
-            choice += [info["value"]] * t
+            choice += [info["value"] if args.variable is None else int(info["variant"][args.variable])] * t
             if info["task"] == "put_back_block":
                 v = info["variant"]
                 pos += [np.array(MATS[v["start_mat"]]) + v["jitter"]] * t
