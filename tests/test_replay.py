@@ -474,13 +474,19 @@ def test_model_defaults_follow_the_training_objective(tmp_path):
 def _suite(run, tmp_path, **env):
     import os
     import subprocess
+    import sys
 
     data = tmp_path / "data"
     data.mkdir(exist_ok=True)
     if not (data / "pbb").exists():
         (data / "pbb").symlink_to(run.data)  # suite.sh reads put_back_block from DATA/pbb
-    env = {"DATA": str(data), "CKPT": str(tmp_path / "ckpt"), "OUT": str(tmp_path / "eval"),
-           "LOGS": str(tmp_path / "logs"), "PRESET": "debug", "SET": "train.steps=1", "EPISODES": "1",
+    shim = tmp_path / "bin" / "dimwam"  # the CLI as conftest runs it, whatever is on PATH (suite.sh cds to ROOT)
+    if not shim.exists():
+        shim.parent.mkdir()
+        shim.write_text(f'#!/bin/sh\nexec "{sys.executable}" -m stages "$@"\n')
+        shim.chmod(0o755)
+    env = {"PATH": f"{shim.parent}{os.pathsep}{os.environ['PATH']}", "DATA": str(data),
+           "CKPT": str(tmp_path / "ckpt"), "OUT": str(tmp_path / "eval"), "LOGS": str(tmp_path / "logs"), "PRESET": "debug", "SET": "train.steps=1", "EPISODES": "1",
            "WORKERS": "0", "REPLAY_ARGS": "--max-steps 8", **env}
     return subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), TASK], capture_output=True, text=True,
                           timeout=600, env={**os.environ, **env})
