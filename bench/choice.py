@@ -6,14 +6,16 @@
 block and then misses the grasp has no choice at all. This measures the attempt instead: the first step after
 the cue is hidden at which the hand comes down to grasp height (below APPROACH_Z above the table) within
 NEAR (x, y) of a candidate; that candidate is the attempted choice, right when it is the one of the shown
-colour (the episode's `variant.target_slot`; chance 1/3). Printed, as a markdown table row per directory (rollouts, or
-demonstrations from `dimwam collect` as the reference): how many rollouts attempted, how many of those were right, when the
-hand first left its waiting pose and when it came down (control steps; the demonstrations wait at a ready pose
-until the cue has left the model's window), and how many moved while the cue was shown (an RMBench failure).
+colour (the episode's `variant.target_slot`; chance 1/3). Printed, as a markdown table row per directory
+(rollouts, or demonstrations from `dimwam collect` as the reference): how many rollouts attempted, how many of
+those were right, when the hand first left its waiting pose and when it came down (control steps; the
+demonstrations wait at a ready pose until the cue has left the model's window), and how many moved while the cue
+was shown (an RMBench failure).
 """
 from __future__ import annotations
 
 import argparse
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +65,7 @@ def main():
           "median step | came down, median step | moved while the target was shown |")
     print("|---|---|---|---|---|---|")
     for root in args.dirs:
-        rows = [r for r in map(attempt, sorted(find_bags(root))) if r is not None][:args.first]
+        rows = list(islice((r for r in map(attempt, sorted(find_bags(root))) if r is not None), args.first))
         if not rows:
             print(f"| {root} | no observe_and_pick_up bags | | | | |")
             continue

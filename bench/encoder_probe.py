@@ -6,8 +6,8 @@ For every episode, the first --frames latent frames (before the arm has moved th
 frame; a ridge regression (closed form, lambda chosen on the training folds) to the memory variable's one-hot (or,
 with --variable, another discrete field of the variant) and, where the task has one, to the block's start
 position (mat centre + jitter). Cross-validated by episode (--folds), so near-identical frames of one episode
-never sit on both sides. Printed per feature set: the choice
-accuracy against chance, and the position error (cm, root mean square) against predicting the mean position.
+never sit on both sides. Printed per feature set: the choice accuracy against chance, and the position error
+(cm, root mean square) against predicting the mean position.
 The same probe on the raw pixels, average-pooled to the latents' grid and at full size, is the baseline measured
 in the same run: an encoder that keeps the block should come close to the pixels.
 """

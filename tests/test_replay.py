@@ -17,8 +17,11 @@ Untrained policies fail, which is fine: these tests check what is written, not h
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -472,10 +475,6 @@ def test_model_defaults_follow_the_training_objective(tmp_path):
 # --- docs/suite.sh: the experiment's script ------------------------------------------------------------------
 
 def _suite(run, tmp_path, **env):
-    import os
-    import subprocess
-    import sys
-
     data = tmp_path / "data"
     data.mkdir(exist_ok=True)
     if not (data / "pbb").exists():
@@ -486,8 +485,9 @@ def _suite(run, tmp_path, **env):
         shim.write_text(f'#!/bin/sh\nexec "{sys.executable}" -m stages "$@"\n')
         shim.chmod(0o755)
     env = {"PATH": f"{shim.parent}{os.pathsep}{os.environ['PATH']}", "DATA": str(data),
-           "CKPT": str(tmp_path / "ckpt"), "OUT": str(tmp_path / "eval"), "LOGS": str(tmp_path / "logs"), "PRESET": "debug", "SET": "train.steps=1", "EPISODES": "1",
-           "WORKERS": "0", "REPLAY_ARGS": "--max-steps 8", **env}
+           "CKPT": str(tmp_path / "ckpt"), "OUT": str(tmp_path / "eval"), "LOGS": str(tmp_path / "logs"),
+           "PRESET": "debug", "SET": "train.steps=1", "EPISODES": "1", "WORKERS": "0", "REPLAY_ARGS": "--max-steps 8",
+           **env}
     return subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), TASK], capture_output=True, text=True,
                           timeout=600, env={**os.environ, **env})
 
