@@ -112,8 +112,10 @@ def plan_jobs(store: EpisodeStore, out: Path, tasks: list[str], seeds: list[int]
 
 
 def collect(out: Path, tasks: list[str], seeds: list[int], env_config: dict, workers: int = 1,
-            resume: bool = False, on_episode: Callable[[dict], None] | None = None) -> EpisodeStore:
-    """Collect every (task, seed) into `out/`; returns the store. `on_episode(info)` runs after each commit."""
+            resume: bool = False, on_episode: Callable[[dict], None] | None = None,
+            on_plan: Callable[[int], None] | None = None) -> EpisodeStore:
+    """Collect every (task, seed) into `out/`; returns the store. `on_plan(n)` runs once with the number of
+    episodes still to collect (fewer on --resume), `on_episode(info)` after each commit."""
     check_rendering()
     out = Path(out)
     if not resume and out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()):
@@ -121,6 +123,8 @@ def collect(out: Path, tasks: list[str], seeds: list[int], env_config: dict, wor
     with exclusive(out):
         store = open_output(Path(out), tasks, env_config, resume)
         jobs = plan_jobs(store, Path(out), tasks, seeds, env_config)
+        if on_plan is not None:
+            on_plan(len(jobs))
         for _, rec in _results(jobs, workers):
             info = dict(rec.info, bag=Path(rec.bag).name)
             store.append_episode(rec.steps, rec.frames, info)

@@ -114,8 +114,10 @@ def torch_threads():
 def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[int], out: Path, workers: int = 2,
              steps_video=None, steps_action=None, skip_video=None, write_bags=True,
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
-             encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None) -> list[dict]:
+             encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None,
+             on_plan: Callable[[int], None] | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
+    `on_plan(n)` runs once with the number of rollouts still to run, `on_rollout(info)` after each.
     `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own;
     `action_history` False hides the executed actions from the predictions (`WorldActionModel.stream`)."""
     check_max_steps(max_steps)
@@ -141,6 +143,8 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                             if stale.exists():
                                 shutil.rmtree(stale)
                     jobs.append(((name, task, seed), replace(job, seed=seed, bag_path=str(bag) if bag else None)))
+        if on_plan is not None:
+            on_plan(len(jobs))
         with open(log, "a") as f:
             for _, info in run_jobs("pipeline.evaluate:replay_one", jobs, workers=workers):
                 f.write(json.dumps(info) + "\n")

@@ -177,8 +177,10 @@ def _dist():
 
 
 def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int | None = None, resume: bool = False,
-          checkpoint_every: int = 200, on_step: Callable[[dict], None] | None = None) -> dict:
-    """Train (or resume) into `out`; returns the last metrics row."""
+          checkpoint_every: int = 200, on_step: Callable[[dict], None] | None = None,
+          on_plan: Callable[[int], None] | None = None) -> dict:
+    """Train (or resume) into `out`; returns the last metrics row. `on_plan(n)` runs once with the number of
+    steps still to make (fewer on --resume), `on_step(row)` after each."""
     from dimwam.wam import WorldActionModel
 
     rank, world, dev = _dist()
@@ -217,6 +219,8 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
     model.train()
     S = preset.model.objective.segments
     last_good = start
+    if on_plan is not None:
+        on_plan(max(total_steps - start, 0))
     row = metrics[-1] if metrics else {}
     for step in range(start, total_steps):
         t0 = time.perf_counter()

@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import List
 
 import typer
-from tqdm import tqdm
+from stages.progress import Progress
 
 from pipeline.seeds import rank_world, train_seeds
 
@@ -38,18 +38,15 @@ def collect(
         out = out / f"rank{rank}"
     env_config = EnvConfig(cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()),
                            image_size=image_size, frame_stride=frame_stride).to_dict()
-    bar = tqdm(total=len(tasks) * len(seeds), desc="collect", unit="ep", dynamic_ncols=True)
-    wins = []
+    wins = []  # this run's episodes
+    with Progress(len(tasks) * len(seeds), "collect", "ep") as bar:
+        def tick(info):
+            wins.append(info["success"])
+            bar.bar.set_postfix(task=info["task"], seed=info["seed"], success=f"{sum(wins)}/{len(wins)}")
+            bar.bar.update()
 
-    def tick(info):
-        wins.append(info["success"])
-        bar.set_postfix(task=info["task"], seed=info["seed"], success=f"{sum(wins)}/{len(wins)}")
-        bar.update()
-
-    try:
-        store = run(out, tasks, seeds, env_config, workers=workers, resume=resume, on_episode=tick)
-    finally:
-        bar.close()
+        store = run(out, tasks, seeds, env_config, workers=workers, resume=resume, on_episode=tick,
+                    on_plan=bar.plan)
     s = store.summary()
     typer.echo(f"{out}: {s['episodes']} episodes, {s['steps']} steps, {s['frames']} frames, "
                f"success {s['success_rate']:.0%}")

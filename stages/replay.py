@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from tqdm import tqdm
+from stages.progress import Progress
 
 
 def replay(
@@ -59,20 +59,16 @@ def replay(
         raise DimwamError(f"--noise-scale must be >= 0 (1 samples the model, 0 is deterministic), got {noise_scale}")
     for c in ckpts:
         check_seeds(check_checkpoint(c, tasks, allow_other_task, encoder), seeds)
-    bar = tqdm(total=len(ckpts) * len(tasks) * len(seeds), desc="replay", unit="rollout", dynamic_ncols=True)
-    wins: dict[str, list] = {}
+    wins: dict[str, list] = {}  # this run's rollouts, per model
+    with Progress(len(ckpts) * len(tasks) * len(seeds), "replay", "rollout") as bar:
+        def tick(info):
+            wins.setdefault(info["model"], []).append(info["success"])
+            bar.bar.set_postfix({m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
+            bar.bar.update()
 
-    def tick(info):
-        wins.setdefault(info["model"], []).append(info["success"])
-        bar.set_postfix({m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
-        bar.update()
-
-    try:
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
                             write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,
-                            noise_scale=noise_scale, action_history=action_history)
-    finally:
-        bar.close()
+                            noise_scale=noise_scale, action_history=action_history, on_plan=bar.plan)
     # the tables cover every task these model names were evaluated on in OUT (one replay per task builds a
     # suite table, as the paper's Table II), on this run's seeds
     keep = [o for o in outcomes if o["model"] in names and o["seed"] in set(seeds)]

@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from tqdm import tqdm
+from stages.progress import Progress
 
 
 def train(
@@ -34,17 +34,13 @@ def train(
     from pipeline.training import train as run_training
 
     total = steps if steps is not None else p.train.steps
-    bar = tqdm(total=total, desc=f"train {memory or 'preset memory'}", unit="step", dynamic_ncols=True)
+    with Progress(total, f"train {memory or 'preset memory'}", "step") as bar:
+        def tick(row):
+            bar.bar.n = row["step"]
+            bar.bar.set_postfix(loss=f"{row['loss_total']:.3f}", seg_s=f"{row['segments_per_s']:.0f}")
+            bar.bar.refresh()
 
-    def tick(row):
-        bar.n = row["step"]
-        bar.set_postfix(loss=f"{row['loss_total']:.3f}", seg_s=f"{row['segments_per_s']:.0f}")
-        bar.refresh()
-
-    try:
         last = run_training(out, p, episodes, run, steps=steps, resume=resume, checkpoint_every=checkpoint_every,
-                            on_step=tick)
-    finally:
-        bar.close()
+                            on_step=tick, on_plan=bar.plan)
     if last:
         typer.echo(f"{out}: step {last['step']}, loss {last['loss_total']:.4f}")

@@ -107,6 +107,16 @@ def test_resume_of_another_task_or_config_is_refused(cli, user_error, collected_
     _assert_untouched(collected_copy, before)
 
 
+def test_resume_of_a_finished_collection_changes_nothing_and_its_bar_starts_full(cli, collected_copy):
+    """--resume with every episode already committed: nothing is simulated, and the progress bar opens at
+    5/5 (not at 0/5 as if nothing were done: its rate and time left count only this run's work)."""
+    before = _snapshot(collected_copy)
+    p = _collect(cli, collected_copy, "--resume", task="all")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "5/5" in p.stderr and "0/5" not in p.stderr, p.stderr
+    _assert_untouched(collected_copy, before)
+
+
 def test_unwritable_out_under_a_file(cli, user_error, tmp_path):
     """A path below a regular file cannot be created, even by root (ENOTDIR)."""
     blocker = tmp_path / "a_file"

@@ -225,3 +225,15 @@ def test_cosine_run_ends_at_zero_rate_and_old_checkpoints_resume(encoded, tmp_pa
     (old / "config.json").write_text(json.dumps(cfg))
     train(old, preset, episodes, run, steps=2, resume=True, checkpoint_every=100)
     assert json.loads((old / "config.json").read_text())["step"] == 2
+
+
+def test_resumed_progress_bar_counts_only_this_runs_steps(encoded, tmp_path):
+    """`dimwam train --resume`: the bar opens at the checkpoint's step, so its rate and time left are this
+    run's (it showed steps/s as if the resumed steps had just been made: an ETA of minutes for hours of work).
+    collect and replay open theirs the same way (stages.progress)."""
+    ck = tmp_path / "ck"
+    assert run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2).returncode == 0
+    p = run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 4, "--resume")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "2/4" in p.stderr and "0/4" not in p.stderr, p.stderr
+

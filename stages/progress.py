@@ -1,0 +1,23 @@
+"""The stages' progress bar: opened once the stage knows how much of its work is left, so that a resumed run
+starts at what earlier runs finished and its rate and time left count only this run's work."""
+from __future__ import annotations
+
+from tqdm import tqdm
+
+
+class Progress:
+    def __init__(self, total: int, desc: str, unit: str):
+        self.total, self.desc, self.unit = total, desc, unit
+        self.bar: tqdm | None = None
+
+    def plan(self, todo: int) -> None:
+        """`todo` of the total are still to do (fewer than the total on --resume)."""
+        self.bar = tqdm(total=self.total, initial=self.total - todo, desc=self.desc, unit=self.unit,
+                        dynamic_ncols=True)
+
+    def __enter__(self) -> "Progress":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.close()
