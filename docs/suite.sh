@@ -18,7 +18,7 @@
 #                   memory), dimwam (8x12 with progress head), 1x32, 4x8, 8x12-noprog; the paper's Table IV
 #                   ablation is MODELS="1x32 4x8 dimwam 8x12-noprog" (a dimwam already trained in CKPT is reused)
 #   JOBS [2]        trainings at once (one core each)
-#   WORKERS [2]     rollout processes                LOGS [data/logs]   PRESET [default]
+#   WORKERS [2]     rollout processes                LOGS [data/logs] (appended to)   PRESET [default]
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
 # The datasets are collected and encoded beforehand (the others with --encoder data/pbb/encoder, so that all
@@ -45,13 +45,15 @@ for task in "${tasks[@]}"; do
   pids=(); ckpts=()
   for m in $MODELS; do
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
+    log=$LOGS/suite_train_${task}_$m.log  # appended to: a resumed training's log keeps the earlier runs
+    echo "== $(date -u +%FT%TZ) dimwam train $data --out $CKPT/$task/$m $(model_args "$m") --resume ${sets[*]}" >> "$log"
     # shellcheck disable=SC2046
     OMP_NUM_THREADS=1 dimwam train "$data" --out "$CKPT/$task/$m" $(model_args "$m") --resume "${sets[@]}" \
-      > "$LOGS/suite_train_${task}_$m.log" 2>&1 &
+      >> "$log" 2>&1 &
     pids+=($!); ckpts+=("$CKPT/$task/$m")
   done
   for p in "${pids[@]}"; do wait "$p"; done
   OMP_NUM_THREADS=1 dimwam replay "${ckpts[@]}" --task "$task" \
-    --episodes "$EPISODES" --workers "$WORKERS" --out "$OUT" $REPLAY_ARGS 2>&1 | tee "$LOGS/suite_replay_${task}.log"
+    --episodes "$EPISODES" --workers "$WORKERS" --out "$OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_replay_${task}.log"
 done
 echo "== done $(date -u +%FT%TZ): $OUT/results.md"

@@ -510,6 +510,8 @@ def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     again = _suite(run, tmp_path, MODELS=" ".join(models))
     assert again.returncode == 0, again.stderr[-3000:]
     assert (tmp_path / "eval" / "rollouts.jsonl").read_text() == logged
+    log = (tmp_path / "logs" / f"suite_train_{TASK}_lingbot-va.log").read_text()
+    assert log.count("== ") == 2 and "--memory none" in log  # a rerun appends to the logs, the first run's kept
 
 
 def test_suite_script_refuses_an_unknown_model(run, tmp_path):
