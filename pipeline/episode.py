@@ -113,7 +113,7 @@ def run_episode(env: MemoryTaskEnv, seed: int, driver: Driver, bag_path: str | P
         out = env.outcome()
         info = {"task": env.name, "seed": int(seed), "instruction": env.instruction, "tmc": env.tmc,
                 "success": bool(out.success), "stages_done": out.stages_done, "n_stages": out.n_stages,
-                "choice": out.choice, "n_steps": t, "n_frames": len(frame_step),
+                "choice": out.choice, "outcome_details": dict(out.extra), "n_steps": t, "n_frames": len(frame_step),
                 "stage_names": list(env.stage_names), "stage_steps": list(getattr(env, "stage_steps", [])),
                 "events": [[int(w), e] for w, e in env.events], "variant": env.variant, **env.memory_info()}
         info["n_choices"] = env.n_choices

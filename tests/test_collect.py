@@ -47,7 +47,8 @@ TOPIC_TYPES = {
     "/task/stage_index": "std_msgs/msg/Int32",
     "/episode/info": "std_msgs/msg/String",
 }
-META_KEYS = ("task", "seed", "instruction", "memory_variable", "value", "evidence", "decision_step", "success")
+META_KEYS = ("task", "seed", "instruction", "memory_variable", "value", "evidence", "decision_step", "success",
+             "outcome_details")
 
 
 def _store(out):

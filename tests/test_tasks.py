@@ -74,6 +74,10 @@ def test_expert_succeeds_without_cameras(runs):
         assert info["n_frames"] == 0 and len(rec.frames["frame_step"]) == 0  # render=False renders nothing
         assert rec.steps["action"].shape == (info["n_steps"], 8)
         assert np.all(np.isfinite(rec.steps["action"]))
+        # the task's own verdict details, in the metadata beside success (e.g. why a rollout failed)
+        details = {"observe_and_pick_up": {"moved_early": False}}.get(runs.name)
+        keys = {"rearrange_blocks": {"presses"}, "swap_blocks": {"stacked", "presses"}}.get(runs.name, set(details or ()))
+        assert set(info["outcome_details"]) == keys and (details is None or info["outcome_details"] == details)
         assert set(np.unique(rec.steps["action"][:, 7])) <= {-1.0, 1.0}  # binary gripper (paper action space)
 
 

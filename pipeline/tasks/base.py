@@ -145,7 +145,8 @@ class Outcome:
     stages_done: int
     n_stages: int
     choice: int | None = None  # the memory-dependent choice the robot made, if the task has one
-    extra: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)  # task-specific details of the verdict, e.g. moved_early; stored
+    # as `outcome_details` in the episode metadata (bag, store, rollouts.jsonl)
 
 
 class MemoryTaskEnv(ManipulationEnv):
