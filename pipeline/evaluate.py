@@ -190,4 +190,4 @@ def outcome_rows(outcomes: list[dict]) -> list[dict]:
     return [{"model": o["model"], "task": o["task"], "tmc": o["tmc"], "seed": o["seed"], "success": o["success"],
              "stages_done": o["stages_done"], "n_stages": o["n_stages"], "choice": o.get("choice"),
              "value": o.get("value"), "n_choices": o.get("n_choices", 0), "n_steps": o["n_steps"],
-             "bag": o.get("bag")} for o in outcomes]
+             "bag": o.get("bag"), "stage_names": o.get("stage_names")} for o in outcomes]

@@ -37,7 +37,12 @@ def summarize(outcomes: list[dict]) -> list[dict]:
         n, k = len(eps), sum(bool(e["success"]) for e in eps)
         lo, hi = wilson(k, n)
         row = {"model": model, "task": task, "tmc": eps[0].get("tmc", ""), "n": n, "sr": k / n, "sr_lo": lo, "sr_hi": hi,
-               "ssr": sum(e["stages_done"] / max(1, e["n_stages"]) for e in eps) / n}
+               "ssr": sum(e["stages_done"] / max(1, e["n_stages"]) for e in eps) / n,
+               # rollouts by the number of stages they completed, 0..the most stages any of them had: where they stop
+               "stages_hist": [sum(e["stages_done"] == s for e in eps) for s in range(max(e["n_stages"] for e in eps) + 1)]}
+        names = {tuple(e.get("stage_names") or ()) for e in eps}
+        if len(names) == 1 and all(e["n_stages"] == len(next(iter(names))) for e in eps):
+            row["stage_names"] = list(next(iter(names)))  # the task's stages, where every rollout had all of them
         kc = eps[0].get("n_choices") or 0
         if kc:
             right = sum(e.get("choice") is not None and e["choice"] == e.get("value") for e in eps)
@@ -84,6 +89,16 @@ def detail_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def stages_table(rows: list[dict]) -> str:
+    """Per model and task: how many rollouts completed 0, 1, 2, ... stages (the stages in order, named where the
+    task's are fixed): where the models stop, which SSR averages away."""
+    lines = ["| Model | Task | n | rollouts by stages completed | stages, in order |", "|---|---|---|---|---|"]
+    for r in rows:
+        hist = " · ".join(f"{s}: {c}" for s, c in enumerate(r["stages_hist"]))
+        lines.append(f"| {r['model']} | {r['task']} | {r['n']} | {hist} | {', '.join(r.get('stage_names', ())) or '—'} |")
+    return "\n".join(lines)
+
+
 def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
     """results.json (raw outcomes), results.csv (rows) and results.md (tables) in `out`."""
     out.mkdir(parents=True, exist_ok=True)
@@ -99,5 +114,6 @@ def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
     (out / "results.md").write_text(
         "## Full-task success rate (%), 95% Wilson interval\n\n" + success_table(rows)
         + f"\n\nn is small (at most {n} rollouts per cell): differences inside the intervals are not evidence.\n\n"
-        "## Stage success and memory choice\n\n" + detail_table(rows) + "\n")
+        "## Stage success and memory choice\n\n" + detail_table(rows) + "\n\n"
+        "## Where the rollouts stop\n\n" + stages_table(rows) + "\n")
     return rows

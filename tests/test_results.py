@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from pipeline.results import detail_table, success_table, summarize, wilson, write_results
+from pipeline.results import detail_table, stages_table, success_table, summarize, wilson, write_results
 
 Z2 = 1.96 ** 2
 
@@ -119,3 +119,22 @@ def test_write_results_writes_consistent_md_csv_json(outcomes, tmp_path):
         [(r["model"], r["task"], r["n"], r["sr"]) for r in rows]
     md = (out / "results.md").read_text()
     assert "at most 4 rollouts per cell" in md and "| M(1) average | — | 62.5 | 75.0 |" in md
+
+
+def test_stages_table_counts_where_rollouts_stop(outcomes):
+    """Rollouts by stages completed, 0..n_stages; the task's stage names where every rollout had all of them."""
+    named = [dict(o, stage_names=["to_centre", "press_button", "put_back"]) if o["task"] == "put_back_block" else o
+             for o in outcomes]
+    rows = {(r["model"], r["task"]): r for r in summarize(named)}
+    assert rows[("A", "put_back_block")]["stages_hist"] == [1, 1, 1, 1]
+    assert rows[("B", "put_back_block")]["stages_hist"] == [1, 0, 0, 3]
+    assert rows[("A", "press_button")]["stages_hist"] == [0, 1, 0, 1]
+    assert "stage_names" not in rows[("A", "press_button")]  # none given
+    table = stages_table(summarize(named))
+    assert _line(table, "B | put_back_block")[2:] == ["4", "0: 1 · 1: 0 · 2: 0 · 3: 3", "to_centre, press_button, put_back"]
+    assert _line(table, "A | rearrange_blocks")[3:] == ["0: 0 · 1: 0 · 2: 2", "—"]
+    # press_button: a count of 1 has 2 stages, a count of 3 has 4; its names then fit no rollout's stages alone
+    mixed = [dict(_o("A", "press_button", "M(n)", False, 1, n_stages=2), stage_names=["p1", "p2", "p3", "c"]),
+             dict(_o("A", "press_button", "M(n)", True, 4, n_stages=4), stage_names=["p1", "p2", "p3", "c"])]
+    [r] = summarize(mixed)
+    assert r["stages_hist"] == [0, 1, 0, 0, 1] and "stage_names" not in r
