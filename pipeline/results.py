@@ -39,10 +39,11 @@ def summarize(outcomes: list[dict]) -> list[dict]:
         row = {"model": model, "task": task, "tmc": eps[0].get("tmc", ""), "n": n, "sr": k / n, "sr_lo": lo, "sr_hi": hi,
                "ssr": sum(e["stages_done"] / max(1, e["n_stages"]) for e in eps) / n,
                # rollouts by the number of stages they completed, 0..the most stages any of them had: where they stop
-               "stages_hist": [sum(e["stages_done"] == s for e in eps) for s in range(max(e["n_stages"] for e in eps) + 1)]}
+               "stages_hist": [sum(e["stages_done"] == s for e in eps)
+                               for s in range(max(e["n_stages"] for e in eps) + 1)]}
         names = {tuple(e.get("stage_names") or ()) for e in eps}
-        if len(names) == 1 and all(e["n_stages"] == len(next(iter(names))) for e in eps):
-            row["stage_names"] = list(next(iter(names)))  # the task's stages, where every rollout had all of them
+        if len(names) == 1 and all(e["n_stages"] == len(*names) for e in eps):
+            row["stage_names"] = list(*names)  # the task's stages, where every rollout had all of them
         kc = eps[0].get("n_choices") or 0
         if kc:
             right = sum(e.get("choice") is not None and e["choice"] == e.get("value") for e in eps)

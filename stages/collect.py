@@ -5,9 +5,9 @@ from pathlib import Path
 from typing import List
 
 import typer
-from stages.progress import Progress
 
 from pipeline.seeds import rank_world, train_seeds
+from stages.progress import Progress
 
 
 def collect(
@@ -39,14 +39,13 @@ def collect(
     env_config = EnvConfig(cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()),
                            image_size=image_size, frame_stride=frame_stride).to_dict()
     wins = []  # this run's episodes
-    with Progress(len(tasks) * len(seeds), "collect", "ep") as bar:
+    with Progress(len(tasks) * len(seeds), "collect", "ep") as progress:
         def tick(info):
             wins.append(info["success"])
-            bar.bar.set_postfix(task=info["task"], seed=info["seed"], success=f"{sum(wins)}/{len(wins)}")
-            bar.bar.update()
+            progress.advance({"task": info["task"], "seed": info["seed"], "success": f"{sum(wins)}/{len(wins)}"})
 
         store = run(out, tasks, seeds, env_config, workers=workers, resume=resume, on_episode=tick,
-                    on_plan=bar.plan)
+                    on_plan=progress.plan)
     s = store.summary()
     typer.echo(f"{out}: {s['episodes']} episodes, {s['steps']} steps, {s['frames']} frames, "
                f"success {s['success_rate']:.0%}")

@@ -15,6 +15,15 @@ class Progress:
         self.bar = tqdm(total=self.total, initial=self.total - todo, desc=self.desc, unit=self.unit,
                         dynamic_ncols=True)
 
+    def advance(self, postfix: dict, to: int | None = None) -> None:
+        """One more done (or, with `to`, that many done in all), showing `postfix` beside the bar."""
+        self.bar.set_postfix(postfix, refresh=False)
+        if to is None:
+            self.bar.update()
+        else:
+            self.bar.n = to
+            self.bar.refresh()
+
     def __enter__(self) -> "Progress":
         return self
 

@@ -5,6 +5,7 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
+
 from stages.progress import Progress
 
 
@@ -60,15 +61,14 @@ def replay(
     for c in ckpts:
         check_seeds(check_checkpoint(c, tasks, allow_other_task, encoder), seeds)
     wins: dict[str, list] = {}  # this run's rollouts, per model
-    with Progress(len(ckpts) * len(tasks) * len(seeds), "replay", "rollout") as bar:
+    with Progress(len(ckpts) * len(tasks) * len(seeds), "replay", "rollout") as progress:
         def tick(info):
             wins.setdefault(info["model"], []).append(info["success"])
-            bar.bar.set_postfix({m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
-            bar.bar.update()
+            progress.advance({m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
 
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
                             write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,
-                            noise_scale=noise_scale, action_history=action_history, on_plan=bar.plan)
+                            noise_scale=noise_scale, action_history=action_history, on_plan=progress.plan)
     # the tables cover every task these model names were evaluated on in OUT (one replay per task builds a
     # suite table, as the paper's Table II), on this run's seeds
     keep = [o for o in outcomes if o["model"] in names and o["seed"] in set(seeds)]

@@ -5,6 +5,7 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
+
 from stages.progress import Progress
 
 
@@ -34,13 +35,12 @@ def train(
     from pipeline.training import train as run_training
 
     total = steps if steps is not None else p.train.steps
-    with Progress(total, f"train {memory or 'preset memory'}", "step") as bar:
+    with Progress(total, f"train {memory or 'preset memory'}", "step") as progress:
         def tick(row):
-            bar.bar.n = row["step"]
-            bar.bar.set_postfix(loss=f"{row['loss_total']:.3f}", seg_s=f"{row['segments_per_s']:.0f}")
-            bar.bar.refresh()
+            progress.advance({"loss": f"{row['loss_total']:.3f}", "seg_s": f"{row['segments_per_s']:.0f}"},
+                             to=row["step"])
 
         last = run_training(out, p, episodes, run, steps=steps, resume=resume, checkpoint_every=checkpoint_every,
-                            on_step=tick, on_plan=bar.plan)
+                            on_step=tick, on_plan=progress.plan)
     if last:
         typer.echo(f"{out}: step {last['step']}, loss {last['loss_total']:.4f}")
