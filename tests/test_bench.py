@@ -12,6 +12,7 @@ from conftest import ROOT
 sys.path.insert(0, str(ROOT / "bench"))
 
 import choice  # noqa: E402  (bench/choice.py)
+import hold_drift  # noqa: E402
 import reach  # noqa: E402
 
 
@@ -31,6 +32,15 @@ def test_choice_finds_the_demonstrations_pick(collected):
     closed = int(np.flatnonzero(act[:, 7] > 0)[0])  # the expert closes its gripper on the block it came down at
     assert np.linalg.norm(p["eef"][closed, :2] - p[f"cand{got['choice']}"][closed, :2]) < choice.NEAR
     assert choice.attempt(_bag(collected, "put_back_block")) is None  # other tasks' bags are skipped
+
+
+def test_hold_drift_of_a_demonstration_and_of_a_motion(collected):
+    """The expert holds still while the target is shown (0 cm); after the cue it sets off (the distance grows)."""
+    bag = _bag(collected, "observe_and_pick_up")
+    assert max(hold_drift.drift(bag, hold_drift.STEPS)) < 0.01
+    left = choice.attempt(bag)["left_step"]
+    far = hold_drift.drift(bag, (left - 40, left + 10))
+    assert far[1] > far[0] + 100 * choice.LEFT / 2
 
 
 def test_reach_measures_a_demonstration(collected):
