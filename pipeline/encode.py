@@ -44,7 +44,10 @@ def fit_frames(stores: list[EpisodeStore], limit: int = MAX_FIT_FRAMES, seed: in
 
 
 def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | None = None, force: bool = False,
-                    progress: Callable[[int], None] | None = None, log: Callable[[str], None] = print) -> dict:
+                    progress: Callable[[int], None] | None = None, log: Callable[[str], None] = print,
+                    on_plan: Callable[[int], None] | None = None) -> dict:
+    """Fit (or reuse) the encoder, then write latents into every store that lacks this encoder's. `on_plan(n)` runs
+    once the encoder is ready, with the number of frames still to encode; `progress(k)` after each k encoded."""
     from dimwam.encoder import ImageAutoencoder, fit
 
     from dimwam.config import get_preset
@@ -80,12 +83,13 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
         log(f"saved encoder {enc_path} ({model.encoder_id})")
     model.freeze()
     report = {"encoder": str(enc_path), "encoder_id": model.encoder_id, "stores": {}}
+    done = {s.path: s.has(LATENT) and s.attrs.get("encoder_id") == model.encoder_id and not force for s in stores}
+    if on_plan is not None:
+        on_plan(sum(s.n_frames for s in stores if not done[s.path]))
     for s in stores:
-        if s.has(LATENT) and s.attrs.get("encoder_id") == model.encoder_id and not force:
+        if done[s.path]:
             log(f"{s.path}: latents from this encoder already present; nothing to do (--force re-encodes)")
             report["stores"][str(s.path)] = "skipped"
-            if progress:
-                progress(s.n_frames)
             continue
 
         def chunks(s=s):

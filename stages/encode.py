@@ -7,6 +7,8 @@ from typing import List, Optional
 import typer
 from tqdm import tqdm
 
+from stages.progress import Progress
+
 
 def encode(
     dirs: List[Path] = typer.Argument(..., help="Collection dirs (holding dataset.zarr) to encode."),
@@ -23,5 +25,6 @@ def encode(
     from pipeline.encode import encode_datasets
 
     total = sum(s.n_frames for s in open_stores(dirs, need_latents=False))
-    with tqdm(total=total, desc="encode", unit="frame", dynamic_ncols=True) as bar:
-        encode_datasets(dirs, preset=preset, encoder=encoder, force=force, progress=bar.update, log=tqdm.write)
+    with Progress(total, "encode", "frame") as progress:
+        encode_datasets(dirs, preset=preset, encoder=encoder, force=force, progress=progress.advance, log=tqdm.write,
+                        on_plan=progress.plan)

@@ -15,11 +15,12 @@ class Progress:
         self.bar = tqdm(total=self.total, initial=self.total - todo, desc=self.desc, unit=self.unit,
                         dynamic_ncols=True)
 
-    def advance(self, postfix: dict, to: int | None = None) -> None:
-        """One more done (or, with `to`, that many done in all), showing `postfix` beside the bar."""
-        self.bar.set_postfix(postfix, refresh=False)
+    def advance(self, n: int = 1, postfix: dict | None = None, to: int | None = None) -> None:
+        """`n` more done (or, with `to`, that many done in all), showing `postfix` beside the bar."""
+        if postfix is not None:
+            self.bar.set_postfix(postfix, refresh=False)
         if to is None:
-            self.bar.update()
+            self.bar.update(n)
         else:
             self.bar.n = to
             self.bar.refresh()

@@ -64,7 +64,7 @@ def replay(
     with Progress(len(ckpts) * len(tasks) * len(seeds), "replay", "rollout") as progress:
         def tick(info):
             wins.setdefault(info["model"], []).append(info["success"])
-            progress.advance({m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
+            progress.advance(postfix={m: f"{sum(w)}/{len(w)}" for m, w in wins.items()})
 
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
                             write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,

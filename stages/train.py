@@ -37,7 +37,7 @@ def train(
     total = steps if steps is not None else p.train.steps
     with Progress(total, f"train {memory or 'preset memory'}", "step") as progress:
         def tick(row):
-            progress.advance({"loss": f"{row['loss_total']:.3f}", "seg_s": f"{row['segments_per_s']:.0f}"},
+            progress.advance(postfix={"loss": f"{row['loss_total']:.3f}", "seg_s": f"{row['segments_per_s']:.0f}"},
                              to=row["step"])
 
         last = run_training(out, p, episodes, run, steps=steps, resume=resume, checkpoint_every=checkpoint_every,

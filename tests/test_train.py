@@ -43,6 +43,8 @@ def test_encode_writes_latents_and_is_a_noop_on_rerun(encoded):
     p = run_cli("encode", encoded, "--preset", "debug")
     assert p.returncode == 0 and "nothing to do" in p.stdout + p.stderr
     assert (encoded / "dataset.zarr" / "zarr.json").read_text() == before
+    n = s.n_frames  # the no-op's bar opens full: the frames encoded before are not counted as this run's work
+    assert f"{n}/{n}" in p.stderr and f" 0/{n}" not in p.stderr, p.stderr
 
 
 def test_train_baseline_and_dimwam_write_checkpoints(encoded, tmp_path):
