@@ -27,6 +27,7 @@ def drift(bag: Path, steps: tuple[int, ...]) -> list[float]:
 
 
 def main():
+    from pipeline.bag import find_bags
     from pipeline.tasks.observe_and_pick_up import CUE_STEPS, STILL_TOL
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -39,7 +40,8 @@ def main():
           f"is shown (steps 0-{CUE_STEPS - 1}): {100 * STILL_TOL:.0f} cm\n")
     print(f"| bags | n | {head} |\n|---|---|" + "---|" * len(steps))
     for d in a.dirs:
-        bags = islice(sorted(b for b in d.iterdir() if b.name.startswith("observe_and_pick_up")), a.first)
+        # bags are named <task>_<seed> (pipeline.collect.bag_name): no metadata read to pick the task's
+        bags = islice((b for b in sorted(find_bags(d)) if b.name.startswith("observe_and_pick_up_")), a.first)
         r = np.array([drift(b, steps) for b in bags])
         if not len(r):
             raise SystemExit(f"error: no observe_and_pick_up bags in {d}")

@@ -42,7 +42,8 @@ def collect(
     with Progress(len(tasks) * len(seeds), "collect", "ep") as progress:
         def tick(info):
             wins.append(info["success"])
-            progress.advance(postfix={"task": info["task"], "seed": info["seed"], "success": f"{sum(wins)}/{len(wins)}"})
+            progress.advance(postfix={"task": info["task"], "seed": info["seed"],
+                                      "success": f"{sum(wins)}/{len(wins)}"})
 
         store = run(out, tasks, seeds, env_config, workers=workers, resume=resume, on_episode=tick,
                     on_plan=progress.plan)
