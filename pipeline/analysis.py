@@ -237,10 +237,10 @@ def plot_success(rows: list[dict], path: Path) -> Path:
 def _results_rows(run: Path) -> list[dict]:
     if (run / RESULTS).exists():
         return json.loads((run / RESULTS).read_text())["rows"]
-    from pipeline.evaluate import outcome_rows
+    from pipeline.evaluate import outcome_rows, read_rollouts
     from pipeline.results import summarize
 
-    rollouts = [json.loads(line) for line in (run / ROLLOUTS).read_text().splitlines() if line]
+    rollouts = read_rollouts(run / ROLLOUTS)
     return summarize(outcome_rows(rollouts)) if rollouts else []
 
 

@@ -19,6 +19,41 @@ from pipeline.seeds import is_eval_seed
 from pipeline.workers import run_jobs
 
 ROLLOUTS = "rollouts.jsonl"
+RECORD_KEYS = ("model", "task", "tmc", "seed", "success", "stages_done", "n_stages", "n_steps")  # outcome_rows reads
+
+
+def read_rollouts(path: Path, repair: bool = False) -> list[dict]:
+    """The records of a rollouts.jsonl (one JSON object per rollout). A last line cut short (the writer was killed
+    mid-line) is dropped, and with `repair` cut from the file so that appends start on a line of their own; any
+    other line that is not a JSON object is an error naming the file and line."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise DimwamError(f"cannot read {path} ({err.strerror}); give a replay output dir or its {ROLLOUTS}") from None
+    lines = raw.split(b"\n")
+    records = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict) or not all(k in rec for k in RECORD_KEYS):
+                raise ValueError
+        except ValueError:
+            if i == len(lines) - 1:  # no newline after it: an interrupted write
+                if repair:
+                    with open(path, "r+b") as f:
+                        f.truncate(len(raw) - len(line))
+                break
+            raise DimwamError(f"{path}, line {i + 1}: not a rollout record (corrupt file); "
+                              "delete that line to drop the rollout, then rerun") from None
+        records.append(rec)
+    else:
+        if repair and raw and not raw.endswith(b"\n"):  # a whole record whose newline was not written
+            with open(path, "ab") as f:
+                f.write(b"\n")
+    return records
 
 
 @dataclass(frozen=True)
@@ -124,7 +159,7 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
     out.mkdir(parents=True, exist_ok=True)
     with exclusive(out):
         log = out / ROLLOUTS
-        done = [json.loads(line) for line in log.read_text().splitlines() if line] if log.exists() else []
+        done = read_rollouts(log, repair=True) if log.exists() else []
         have = {(o["model"], o["task"], o["seed"]) for o in done}
         jobs = []
         for ckpt, name in zip(ckpts, names):
@@ -153,6 +188,40 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                 if on_rollout is not None:
                     on_rollout(info)
     return done
+
+
+def merge_runs(sources: list[Path], out: Path) -> list[dict]:
+    """The rollouts of several replay runs (output dirs or their rollouts.jsonl) as one run in `out`:
+    OUT/rollouts.jsonl, then the tables (`pipeline.results.write_results`). Runs of different tasks, seeds or
+    machines merge into one suite table; a rollout (model, task, seed) in two sources must be the same record
+    (same checkpoint and outcome), else a model name would mean two things in one table. Returns the records."""
+    from pipeline.results import write_results
+
+    merged: dict[tuple, tuple[dict, Path]] = {}
+    for src in sources:
+        path = Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src)
+        if not path.exists():
+            raise DimwamError(f"{src}: no {ROLLOUTS} there; give replay output dirs (the --out of `dimwam replay`) "
+                              f"or their {ROLLOUTS} files")
+        for rec in read_rollouts(path):
+            key = (rec["model"], rec["task"], rec["seed"])
+            if key in merged:
+                old, where = merged[key]
+                same = all(old.get(k) == rec.get(k) for k in ("checkpoint", "success", "stages_done"))
+                if not same:
+                    raise DimwamError(f"{key[0]} on {key[1]} seed {key[2]} is in both {where} and {path} with another "
+                                      "checkpoint or outcome; merge runs whose model names mean one checkpoint per task")
+                continue
+            merged[key] = (rec, path)
+    if not merged:
+        raise DimwamError(f"no rollouts in {', '.join(map(str, sources))}; run `dimwam replay` first")
+    records = [rec for rec, _ in merged.values()]
+    with exclusive(out):
+        tmp = Path(out) / (ROLLOUTS + ".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+        tmp.replace(Path(out) / ROLLOUTS)
+        write_results(Path(out), outcome_rows(records))
+    return records
 
 
 def model_defaults(ckpt: Path, skip_video: bool | None, action_history: bool | None) -> tuple[bool, bool]:

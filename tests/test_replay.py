@@ -174,13 +174,14 @@ def test_tables_have_n_per_cell_and_agree_with_rollouts(run):
 
 
 def test_rerun_redoes_only_the_rollout_that_was_not_logged(run, cli, tmp_path):
-    """As if replay had been killed after the last rollout's bag but before its line in rollouts.jsonl: the
-    rerun redoes that rollout alone, rewriting its bag; the logged ones are neither rerun nor touched."""
+    """As if replay had been killed after the last rollout's bag, halfway through its line in rollouts.jsonl:
+    the rerun drops the cut line, redoes that rollout alone, rewriting its bag; the logged ones are neither
+    rerun nor touched."""
     out = tmp_path / "eval"
     shutil.copytree(run.out, out)
     lines = (out / "rollouts.jsonl").read_text().splitlines()
     lost = json.loads(lines[-1])
-    (out / "rollouts.jsonl").write_text("\n".join(lines[:-1]) + "\n")
+    (out / "rollouts.jsonl").write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])
     stamps = {b: b.stat().st_mtime_ns for b in (out / "bags").rglob("*.mcap")}
     proc = cli("replay", run.mem, run.base, "--task", TASK, "-n", EPISODES, "--out", out, "--workers", 0,
                "--max-steps", MAX_STEPS)
@@ -192,6 +193,24 @@ def test_rerun_redoes_only_the_rollout_that_was_not_logged(run, cli, tmp_path):
     changed = {b for b, t in stamps.items() if b.stat().st_mtime_ns != t}
     assert changed == {out / "bags" / lost["model"] / lost["bag"] / f"{lost['bag']}.mcap"}
     assert len(json.loads((out / "results.json").read_text())["rollouts"]) == len(lines)
+
+
+def test_results_merges_replay_runs_into_the_same_tables(run, cli, user_error, tmp_path):
+    """`dimwam results` over a replay dir writes the tables replay wrote; split into two runs, the same."""
+    proc = cli("results", run.out, "--out", tmp_path / "one")
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "one" / "results.md").read_text() == (run.out / "results.md").read_text()
+    assert proc.stdout.strip() == (run.out / "results.md").read_text().strip()
+    lines = (run.out / "rollouts.jsonl").read_text().splitlines(keepends=True)
+    halves = [tmp_path / "a.jsonl", tmp_path / "b.jsonl"]
+    halves[0].write_text("".join(lines[::2]))
+    halves[1].write_text("".join(lines[1::2]))
+    assert cli("results", *halves, "--out", tmp_path / "two").returncode == 0
+    assert (tmp_path / "two" / "results.md").read_text() == (run.out / "results.md").read_text()
+    halves[1].write_text("".join(lines[1::2]) + "garbage\n" + lines[0])
+    user_error(cli("results", *halves, "--out", tmp_path / "three"), "b.jsonl, line", "not a rollout record")
+    user_error(cli("results", tmp_path / "missing", "--out", tmp_path / "three"), "no rollouts.jsonl there")
+    assert not (tmp_path / "three" / "rollouts.jsonl").exists()
 
 
 # --- seeds and bad inputs --------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
-"""The evaluation metrics and tables (pipeline/results.py): Wilson intervals against hand-computed values, and
-`summarize` / `success_table` / `write_results` on constructed outcomes, with no simulation."""
+"""The evaluation metrics and tables (pipeline/results.py): Wilson intervals against hand-computed values,
+`summarize` / `success_table` / `write_results` on constructed outcomes, and the rollouts.jsonl reader and
+run merger of `dimwam results` (pipeline/evaluate.py), with no simulation."""
 from __future__ import annotations
 
 import csv
@@ -8,6 +9,8 @@ import math
 
 import pytest
 
+from pipeline.errors import DimwamError
+from pipeline.evaluate import merge_runs, read_rollouts
 from pipeline.results import detail_table, stages_table, success_table, summarize, wilson, write_results
 
 Z2 = 1.96 ** 2
@@ -138,3 +141,69 @@ def test_stages_table_counts_where_rollouts_stop(outcomes):
              dict(_o("A", "press_button", "M(n)", True, 4, n_stages=4), stage_names=["p1", "p2", "p3", "c"])]
     [r] = summarize(mixed)
     assert r["stages_hist"] == [0, 1, 0, 0, 1] and "stage_names" not in r
+
+
+# --- rollouts.jsonl: reading, repairing, merging runs (`dimwam results`) -----------------------------------
+
+def _rec(model, task, seed, success, ckpt="ck"):
+    return dict(_o(model, task, "M(1)", success, 3 if success else 0), seed=seed, n_steps=100,
+                checkpoint=f"/{ckpt}/{task}/{model}")
+
+
+def _write(path, recs, tail=""):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in recs) + tail)
+    return path
+
+
+def test_read_rollouts_drops_and_repairs_a_line_cut_short(tmp_path):
+    recs = [_rec("A", "put_back_block", s, s % 2 == 0) for s in range(3)]
+    path = _write(tmp_path / "rollouts.jsonl", recs, tail='{"model": "A", "ta')
+    assert read_rollouts(path) == recs
+    assert path.read_text().endswith('"ta'), "reading without repair must not change the file"
+    assert read_rollouts(path, repair=True) == recs
+    assert path.read_text() == "".join(json.dumps(r) + "\n" for r in recs)
+    # a whole last record whose newline was not written is kept, and the newline is added for the next append
+    path.write_text(path.read_text() + json.dumps(recs[0]))
+    assert read_rollouts(path, repair=True) == recs + [recs[0]]
+    assert path.read_text().endswith("}\n")
+
+
+@pytest.mark.parametrize("bad", ['{"model": "A"}', "not json", "[1, 2]", "\xff\xfe"])
+def test_read_rollouts_names_the_corrupt_line(tmp_path, bad):
+    path = _write(tmp_path / "rollouts.jsonl", [_rec("A", "put_back_block", 0, True)], tail=bad + "\n")
+    with pytest.raises(DimwamError, match=r"rollouts.jsonl, line 2: not a rollout record"):
+        read_rollouts(path)
+
+
+def test_merge_runs_builds_one_table_from_runs_of_different_tasks(tmp_path):
+    a = _write(tmp_path / "run_a" / "rollouts.jsonl",
+               [_rec(m, "put_back_block", s, m == "dimwam" and s == 0) for m in ("dimwam", "lingbot-va") for s in range(2)])
+    b = _write(tmp_path / "b.jsonl", [_rec(m, "swap_blocks", s, False) for m in ("dimwam", "lingbot-va") for s in range(2)])
+    # b's first record again, as when the same run is merged twice: kept once
+    c = _write(tmp_path / "c.jsonl", [json.loads(b.read_text().splitlines()[0])])
+    recs = merge_runs([a.parent, b, c], tmp_path / "merged")
+    assert len(recs) == 8
+    out = tmp_path / "merged"
+    assert read_rollouts(out / "rollouts.jsonl") == recs
+    rows = {(r["model"], r["task"]): r for r in json.loads((out / "results.json").read_text())["rows"]}
+    assert set(rows) == {(m, t) for m in ("dimwam", "lingbot-va") for t in ("put_back_block", "swap_blocks")}
+    assert rows["dimwam", "put_back_block"]["sr"] == 0.5 and rows["lingbot-va", "put_back_block"]["sr"] == 0.0
+    assert all(r["n"] == 2 for r in rows.values())
+    md = (out / "results.md").read_text()
+    assert "swap_blocks" in md and "put_back_block" in md
+    # OUT may be a source: merging it with a new run extends it
+    d = _write(tmp_path / "d.jsonl", [_rec("dimwam", "press_button", 0, True)])
+    assert len(merge_runs([out, d], out)) == 9
+
+
+def test_merge_runs_refuses_one_name_for_two_checkpoints_and_empty_or_missing_sources(tmp_path):
+    a = _write(tmp_path / "a.jsonl", [_rec("dimwam", "put_back_block", 0, True)])
+    b = _write(tmp_path / "b.jsonl", [_rec("dimwam", "put_back_block", 0, True, ckpt="other")])
+    with pytest.raises(DimwamError, match="is in both .*a.jsonl and .*b.jsonl"):
+        merge_runs([a, b], tmp_path / "o")
+    assert not (tmp_path / "o" / "rollouts.jsonl").exists()
+    with pytest.raises(DimwamError, match="no rollouts.jsonl there"):
+        merge_runs([tmp_path / "nowhere"], tmp_path / "o")
+    with pytest.raises(DimwamError, match="no rollouts in"):
+        merge_runs([_write(tmp_path / "e.jsonl", [])], tmp_path / "o")

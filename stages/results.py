@@ -1,0 +1,29 @@
+"""`dimwam results`: the tables of several replay runs merged into one (DESIGN.md §6)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List
+
+import typer
+
+
+def results(
+    sources: List[Path] = typer.Argument(..., help="Replay output dirs (the --out of `dimwam replay`) or their "
+                                         "rollouts.jsonl files."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output dir: OUT/rollouts.jsonl, OUT/results.{md,csv,json}."),
+):
+    """Merge the rollouts of several `dimwam replay` runs and write the tables over all of them.
+
+    For a suite evaluated task by task, over sessions or on several machines: each run's rollouts.jsonl is
+    small, so it can be kept (docs/runs/ in this repository) and the suite table rebuilt from the kept files.
+    A rollout (model, task, seed) found in two sources must be the same record; a model name must mean one
+    checkpoint per task. OUT may be one of the sources (it is read before it is rewritten).
+
+    Reads: SOURCE/rollouts.jsonl. Writes: OUT/rollouts.jsonl (the merged records) and OUT/results.{md,csv,json}
+    (as `dimwam replay`). Rollout bags are not copied: `dimwam analyze` wants the replay dir itself.
+    """
+    from pipeline.evaluate import merge_runs
+
+    records = merge_runs(sources, out)
+    typer.echo(f"{len(records)} rollouts from {len(sources)} source(s) -> {out}", err=True)
+    typer.echo((out / "results.md").read_text())
