@@ -197,9 +197,13 @@ def merge_runs(sources: list[Path], out: Path) -> list[dict]:
     (same checkpoint and outcome), else a model name would mean two things in one table. Returns the records."""
     from pipeline.results import write_results
 
+    paths = [Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src) for src in sources]
+    target = Path(out) / ROLLOUTS
+    if target.exists() and not any(p.resolve() == target.resolve() for p in paths if p.exists()):
+        raise DimwamError(f"{out} holds rollouts of its own, which this would replace; name it among the sources to "
+                          "extend it, or choose another --out")
     merged: dict[tuple, tuple[dict, Path]] = {}
-    for src in sources:
-        path = Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src)
+    for src, path in zip(sources, paths):
         if not path.exists():
             raise DimwamError(f"{src}: no {ROLLOUTS} there; give replay output dirs (the --out of `dimwam replay`) "
                               f"or their {ROLLOUTS} files")

@@ -17,7 +17,8 @@ def results(
     For a suite evaluated task by task, over sessions or on several machines: each run's rollouts.jsonl is
     small, so it can be kept (docs/runs/ in this repository) and the suite table rebuilt from the kept files.
     A rollout (model, task, seed) found in two sources must be the same record; a model name must mean one
-    checkpoint per task. OUT may be one of the sources (it is read before it is rewritten).
+    checkpoint per task. OUT may be one of the sources (it is read before it is rewritten); an OUT holding
+    rollouts that are not among the sources is refused, never replaced.
 
     Reads: SOURCE/rollouts.jsonl. Writes: OUT/rollouts.jsonl (the merged records) and OUT/results.{md,csv,json}
     (as `dimwam replay`). Rollout bags are not copied: `dimwam analyze` wants the replay dir itself.

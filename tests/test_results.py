@@ -192,8 +192,12 @@ def test_merge_runs_builds_one_table_from_runs_of_different_tasks(tmp_path):
     assert all(r["n"] == 2 for r in rows.values())
     md = (out / "results.md").read_text()
     assert "swap_blocks" in md and "put_back_block" in md
-    # OUT may be a source: merging it with a new run extends it
+    # OUT may be a source: merging it with a new run extends it; an OUT with rollouts not named is refused
     d = _write(tmp_path / "d.jsonl", [_rec("dimwam", "press_button", 0, True)])
+    before = (out / "rollouts.jsonl").read_text()
+    with pytest.raises(DimwamError, match="holds rollouts of its own"):
+        merge_runs([d], out)
+    assert (out / "rollouts.jsonl").read_text() == before
     assert len(merge_runs([out, d], out)) == 9
 
 
