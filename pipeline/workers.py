@@ -5,6 +5,10 @@ episodes), taking everything its process held. So each worker is a separate proc
 time and sends back the finished result; the parent watches every worker's process sentinel, and when one dies
 it starts a new worker and re-queues that job. Results come back in completion order.
 
+Workers die with their parent (Linux: PR_SET_PDEATHSIG). Without that, a parent killed alone (`kill`, `kill -9`
+of the `dimwam` process, not its group) left its workers finishing their current episode, and a `--resume`
+started meanwhile redid the same seed into the same bag directory: the two writers broke each other's bag.
+
 A job handler is a module-level function `handler(job, cache) -> result`, where `cache` is a per-process dict
 for expensive objects (environments, models) that survive between jobs.
 """
@@ -13,6 +17,8 @@ from __future__ import annotations
 import importlib
 import multiprocessing as mp
 import os
+import signal
+import sys
 import traceback
 from collections import deque
 from multiprocessing.connection import wait
@@ -28,7 +34,19 @@ def _resolve(handler: str) -> Callable:
     return getattr(importlib.import_module(module), name)
 
 
-def _worker_main(conn, handler: str, env: dict) -> None:
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux only; elsewhere a no-op)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
+
+
+def _worker_main(conn, handler: str, env: dict, parent: int) -> None:
+    _die_with_parent(parent)
     os.environ.update(env)
     fn, cache = _resolve(handler), {}
     while True:
@@ -47,7 +65,7 @@ def _worker_main(conn, handler: str, env: dict) -> None:
 class _Worker:
     def __init__(self, ctx, handler: str, env: dict):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, handler, env), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, handler, env, os.getpid()), daemon=True)
         self.proc.start()
         child.close()
         self.job: tuple[Any, Any] | None = None

@@ -277,3 +277,46 @@ def test_egl_present_passes(monkeypatch):
     monkeypatch.setattr(collect_mod.ctypes.util, "find_library", lambda name: seen.append(name) or "libEGL.so.1")
     check_rendering()
     assert seen == ["EGL"]
+
+
+SLOW_HANDLER = '''
+import os, time
+
+def slow(job, cache):
+    with open(job, "w") as f:
+        f.write(str(os.getpid()))
+    time.sleep(120)
+'''
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = next(ln for ln in open(f"/proc/{pid}/status") if ln.startswith("State:"))
+    except (FileNotFoundError, StopIteration):
+        return False
+    return " Z " not in state  # a zombie has exited
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_die_with_their_parent(tmp_path):
+    """kill -9 of the parent alone (not its process group): its worker must not go on writing its episode,
+    where a resumed run would redo the same seed into the same bag."""
+    (tmp_path / "slowmod.py").write_text(SLOW_HANDLER)
+    pidfile = tmp_path / "worker.pid"
+    script = (f"import sys; sys.path.insert(0, {str(tmp_path)!r}); from pipeline.workers import run_jobs; "
+              f"list(run_jobs('slowmod:slow', [(0, {str(pidfile)!r})], workers=1))")
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.monotonic() + 60
+        while not (pidfile.exists() and pidfile.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        worker = int(pidfile.read_text())
+        assert _alive(worker)
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + 10
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(worker), "the worker outlived its killed parent"
+    finally:
+        parent.kill()
