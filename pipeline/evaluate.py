@@ -221,10 +221,10 @@ def merge_runs(sources: list[Path], out: Path) -> list[dict]:
         raise DimwamError(f"no rollouts in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
     with exclusive(out):
-        tmp = Path(out) / (ROLLOUTS + ".tmp")
+        tmp = target.with_name(ROLLOUTS + ".tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
-        tmp.replace(Path(out) / ROLLOUTS)
-        write_results(Path(out), outcome_rows(records))
+        tmp.replace(target)
+        write_results(target.parent, outcome_rows(records))
     return records
 
 
