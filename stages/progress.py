@@ -17,8 +17,8 @@ class Progress:
 
     def advance(self, n: int = 1, postfix: dict | None = None, to: int | None = None) -> None:
         """`n` more done (or, with `to`, that many done in all), showing `postfix` beside the bar."""
-        if postfix is not None:
-            self.bar.set_postfix(postfix, refresh=False)
+        if postfix is not None:  # ints as written: tqdm would print seed 1000000 as "1e+6"
+            self.bar.set_postfix({k: str(v) if isinstance(v, int) else v for k, v in postfix.items()}, refresh=False)
         if to is None:
             self.bar.update(n)
         else:

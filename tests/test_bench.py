@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import sys
+from types import SimpleNamespace
 
 import numpy as np
+import torch
 
 from pipeline.bag import BagReader, find_bags
 
@@ -12,6 +14,7 @@ from conftest import ROOT
 sys.path.insert(0, str(ROOT / "bench"))
 
 import choice  # noqa: E402  (bench/choice.py)
+import decision_choice  # noqa: E402
 import hold_drift  # noqa: E402
 import reach  # noqa: E402
 
@@ -49,3 +52,29 @@ def test_reach_measures_a_demonstration(collected):
     assert eef.shape == block.shape and eef.shape[1] == 3 and act.shape[1] == 8
     m = reach.measures(eef, block, act)
     assert m["min_dist"] < 0.04 and m["lift"] >= 0.05 and m["close_step"] > 0
+
+
+def _decision_episode(value: int, J: int = 4, frames: int = 12, decision: int = 16):
+    """(episode, info): the arm holds still until the decision, then joint 0 moves up for value 0, down for 1."""
+    a = np.zeros((frames * J, 8), np.float32)
+    t = np.arange(decision, frames * J)
+    a[t, 0] = (1 if value == 0 else -1) * 0.01 * (t - decision + 1)
+    return SimpleNamespace(actions=torch.from_numpy(a), seed=value), {"value": value, "decision_step": decision}
+
+
+def test_decision_choice_scores_where_a_chunk_heads():
+    """bench/decision_choice.py: demonstrations are scored as their own value; a predicted chunk heading the
+    other way is scored as the other value; a policy that stays put moves by nothing."""
+    J, S = 4, 3
+    ref = [_decision_episode(v) for v in (0, 1, 0, 1)]
+    c = decision_choice.centres(ref, J, S)
+    assert set(c) == {0, 1} and not np.allclose(c[0], c[1])
+    for e, i in (_decision_episode(0), _decision_episode(1)):
+        assert decision_choice.nearest(decision_choice.decision_motion(e.actions.numpy(), 16, J, S), c) == i["value"]
+    e, _ = _decision_episode(1)
+    d = 16 // J
+    other = _decision_episode(0)[0].actions.numpy()
+    heads_up = {k: other[(k + 1) * J - 1] for k in range(d, d + S)}
+    assert decision_choice.nearest(decision_choice.decision_motion(e.actions.numpy(), 16, J, S, heads_up), c) == 0
+    still = {k: e.actions[k * J - 1].numpy() for k in range(d, d + S)}
+    assert np.allclose(decision_choice.decision_motion(e.actions.numpy(), 16, J, S, still), 0)

@@ -195,3 +195,15 @@ def test_info_on_a_store_with_a_missing_bag(cli, collected_copy):
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
     problems = json.loads(proc.stdout)["problems"]
     assert len(problems) == 1 and first in problems[0]
+
+
+def test_progress_bar_shows_seeds_as_written(capsys):
+    """A bar's postfix prints an evaluation seed in full, not in tqdm's number format ("1e+6")."""
+    from stages.progress import Progress
+
+    with Progress(2, "collect", "ep") as progress:
+        progress.plan(2)
+        progress.advance(postfix={"seed": 1_000_000, "success": "1/1"})
+        progress.bar.refresh()
+        shown = str(progress.bar)
+    assert "seed=1000000" in shown and "1e+6" not in shown, shown
