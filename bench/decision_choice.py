@@ -1,22 +1,30 @@
 """The memory choice alone: at a demonstration's decision, which option does a checkpoint steer to? (issue 7)
 
     python bench/decision_choice.py data/rearrange_blocks data/rb-heldout \
-        data/ckpt/s6000/rearrange_blocks/{lingbot-va,dimwam} [--episodes 40] [--segments 6]
+        data/ckpt/s6000/rearrange_blocks/{lingbot-va,dimwam} [--episodes 40] [--segments 1]
 
 `dimwam replay`'s choice accuracy counts only the rollouts whose motor skill reached the decision, and those
 rollouts have drifted from the demonstrations by then. This measures the decision without either: each
 demonstration of HELDOUT (collected from seeds no checkpoint trained on) is streamed teacher-forced
 (bench/teacher_forced.py) through its real frames and executed actions up to its decision (the episode's
 `decision_step`, when the expert sets off for the option its memory variable names; the task's evidence has left
-the model's window by then, `dimwam audit`), and at that decision and the next --segments - 1 the policy's
-predicted motion is taken (per decision, the last action of its chunk minus the latest executed action, 7
-joints). The predicted choice is the value of the memory variable whose mean demonstrated motion over those
-decisions, in the REF demonstrations (the training set, so the scored episodes never shape the reference), is
-the nearest to it. Printed, a markdown row per checkpoint: episodes, right, accuracy with its 95% Wilson
-interval, and chance (here: the share of HELDOUT's commonest value, what a model that always steers the same way
-scores); the first row classifies HELDOUT's own demonstrated motion the same way (the ceiling: how
-well the reference separates the options at all). A model without memory cannot know the answer here; one whose
-memory holds it steers to the right option more often than chance.
+the model's window by then, `dimwam audit`), and at that decision (and the next --segments - 1) the policy's
+predicted motion is taken: per decision, the last action of its chunk minus the latest executed action, 7
+joints. Keep --segments at 1 where the expert sets off at once (rearrange_blocks, put_back_block): the frames
+after the decision show the demonstration's own arm heading for the answer, which any model can follow.
+
+The reference is the REF demonstrations (the training set, so the scored episodes never shape it): per value of
+the memory variable, the mean demonstrated motion at the decision. Two measures, a markdown row per checkpoint:
+- the choice: the value whose reference motion is the nearest to the predicted motion; right answers, accuracy
+  with its 95% Wilson interval, chance (here: the share of HELDOUT's commonest value, what a model that always
+  steers the same way scores) and right answers per value (such a model gets all of one value and none of the
+  others);
+- AUC: whether the predicted motion carries the value at all, whatever its bias: per pair of values (a, b), the
+  probability that an episode of value b projects further along the reference direction c_b - c_a than one of
+  value a (0.5: nothing; 1: always), averaged over the pairs, with a 95% bootstrap interval over the episodes.
+The first row scores HELDOUT's own demonstrated motion the same way (the ceiling: how well the reference
+separates the options at all). A model without memory cannot know the answer at the decision; one whose memory
+holds it does better than chance and than AUC 0.5.
 """
 from __future__ import annotations
 
@@ -65,6 +73,30 @@ def nearest(x, centres: dict) -> int:
     return min(centres, key=lambda v: float(np.linalg.norm(x - centres[v])))
 
 
+def auc(xs: np.ndarray, truth: np.ndarray, centres: dict) -> float:
+    """Mean over the pairs of values a < b (both in truth) of P(score of a value-b episode > score of a value-a
+    one) + P(tie) / 2, the score being the projection of the motion on centres[b] - centres[a]."""
+    out = []
+    for a in centres:
+        for b in centres:
+            if a < b and (truth == a).any() and (truth == b).any():
+                s = xs @ (centres[b] - centres[a])
+                sb, sa = s[truth == b][:, None], s[truth == a][None, :]
+                out.append(float((sb > sa).mean() + 0.5 * (sb == sa).mean()))
+    return float(np.mean(out)) if out else float("nan")
+
+
+def auc_interval(xs, truth, centres, draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% bootstrap interval of `auc`, the episodes resampled within each value."""
+    rng = np.random.default_rng(seed)
+    groups = [np.flatnonzero(truth == v) for v in np.unique(truth)]
+    stats = []
+    for _ in range(draws):
+        idx = np.concatenate([rng.choice(g, len(g)) for g in groups])
+        stats.append(auc(xs[idx], truth[idx], centres))
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
 def main():
     import torch
 
@@ -77,7 +109,7 @@ def main():
     ap.add_argument("heldout", help="demonstrations to score, from seeds the checkpoints did not train on")
     ap.add_argument("ckpts", nargs="+")
     ap.add_argument("--episodes", type=int, default=None, help="score the first N of HELDOUT (default: all)")
-    ap.add_argument("--segments", type=int, default=6, help="decisions from the decision step on")
+    ap.add_argument("--segments", type=int, default=1, help="decisions from the decision step on")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale`")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -98,27 +130,31 @@ def main():
             c = centres(ref, J, S)
             counts = [sum(int(i["value"]) == v for _, i in held) for v in c]
             chance = 100.0 * max(counts) / len(held)  # what always answering the commonest value scores
-            right = sum(nearest(decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S), c) == int(i["value"])
-                        for e, i in held)
-            rows.append(("demonstrations (ceiling)", "-", len(held), right, chance))
+            xs = [decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S) for e, i in held]
+            rows.append(("demonstrations (ceiling)", "-", held, xs, c, chance))
             loaded[(n, J)] = held, c, chance
         held, c, chance = loaded[(n, J)]
-        right = 0
+        xs = []
         for e, i in held:
             d = int(i["decision_step"]) // J
             ends = {k: a[0, -1].numpy() for k, _, a in decisions(model, e, d + S, start=d, noise_scale=args.noise_scale)}
             if len(ends) < S:
                 raise SystemExit(f"seed {e.seed}: the episode ends {S - len(ends)} segments after its decision; "
                                  "lower --segments")
-            x = decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S, ends)
-            right += nearest(x, c) == int(i["value"])
-        rows.append((ck, step, len(held), right, chance))
+            xs.append(decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S, ends))
+        rows.append((ck, step, held, xs, c, chance))
 
-    print("| Source | Step | Episodes | Right | Accuracy % [95% CI] | Chance % |")
-    print("|---|---|---|---|---|---|")
-    for src, step, n, k, chance in rows:
+    print("| Source | Step | Episodes | Right | Accuracy % [95% CI] | Chance % | Right, by value | AUC [95% CI] |")
+    print("|---|---|---|---|---|---|---|---|")
+    for src, step, held, xs, c, chance in rows:
+        truth = np.array([int(i["value"]) for _, i in held])
+        said = np.array([nearest(x, c) for x in xs])
+        n, k = len(truth), int((said == truth).sum())
         lo, hi = wilson(k, n)
-        print(f"| {src} | {step} | {n} | {k} | {100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | {chance:.1f} |")
+        by = " · ".join(f"{v}: {int(((said == v) & (truth == v)).sum())}/{int((truth == v).sum())}" for v in np.unique(truth))
+        a, (alo, ahi) = auc(np.array(xs), truth, c), auc_interval(np.array(xs), truth, c)
+        print(f"| {src} | {step} | {n} | {k} | {100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | {chance:.1f} | {by} "
+              f"| {a:.2f} [{alo:.2f}, {ahi:.2f}] |")
 
 
 if __name__ == "__main__":

@@ -78,3 +78,17 @@ def test_decision_choice_scores_where_a_chunk_heads():
     assert decision_choice.nearest(decision_choice.decision_motion(e.actions.numpy(), 16, J, S, heads_up), c) == 0
     still = {k: e.actions[k * J - 1].numpy() for k in range(d, d + S)}
     assert np.allclose(decision_choice.decision_motion(e.actions.numpy(), 16, J, S, still), 0)
+
+
+def test_decision_choice_auc_sees_information_a_biased_choice_hides():
+    """A policy biased towards value 1 chooses 1 every time, yet its motion still ranks the episodes by value
+    (AUC 1); a policy whose motion does not depend on the value has AUC 0.5; the AUC of reversed motion is 0."""
+    c = {0: np.array([-1.0, 0.0]), 1: np.array([1.0, 0.0])}
+    truth = np.array([0, 0, 0, 1, 1, 1])
+    biased = np.array([[0.2, 0.0]] * 3 + [[0.6, 0.0]] * 3)
+    assert [decision_choice.nearest(x, c) for x in biased] == [1] * 6
+    assert decision_choice.auc(biased, truth, c) == 1.0
+    lo, hi = decision_choice.auc_interval(biased, truth, c, draws=200)
+    assert lo == hi == 1.0
+    assert decision_choice.auc(np.ones((6, 2)), truth, c) == 0.5
+    assert decision_choice.auc(-biased, truth, c) == 0.0
