@@ -125,7 +125,7 @@ def bench_collect(task: str, cfg: EnvConfig, seeds: list[int], workers: int, wor
     worker has committed its first episode (what a long collection approaches; None if too few episodes)."""
     commits = []  # (time, n_steps) per committed episode
     start = time.perf_counter()
-    store = collect(work / "collect", [task], seeds, cfg.to_dict(), workers=workers,
+    store = collect(work / "collect", {task: seeds}, cfg.to_dict(), workers=workers,
                     on_episode=lambda info: commits.append((time.perf_counter(), info["n_steps"])))
     dt = time.perf_counter() - start
     assert store.n_episodes == len(seeds) and store.verify(work / "collect" / "bags") == []

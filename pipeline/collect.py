@@ -63,17 +63,17 @@ def collect_one(job: CollectJob, cache: dict):
     return run_episode(cache[key], job.seed, ExpertDriver(), bag_path=job.bag_path)
 
 
-def store_attrs(tasks: list[str], env_config: dict) -> dict:
+def store_attrs(tasks: list[str], env_config: dict, balance: bool = False) -> dict:
     from pipeline.tasks import task_class
     from pipeline.tasks.base import ACTION_LABELS
 
     return {"tasks": tasks, "env_config": env_config, "cameras": list(env_config["cameras"]),
             "fps": env_config["control_freq"], "frame_stride": env_config["frame_stride"],
             "image_size": env_config["image_size"], "action_labels": list(ACTION_LABELS),
-            "instructions": {t: task_class(t).instruction for t in tasks}}
+            "instructions": {t: task_class(t).instruction for t in tasks}, "balance": balance}
 
 
-def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool) -> EpisodeStore:
+def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool, balance: bool = False) -> EpisodeStore:
     """Create `out/` (dataset + bags), or reopen it with --resume after checking it is the same collection."""
     store_path = out / STORE_NAME
     try:
@@ -83,24 +83,28 @@ def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool) -> 
             if a.get("tasks") != tasks or a.get("env_config") != env_config:
                 raise DimwamError(f"--resume: {store_path} holds tasks {a.get('tasks')} with env config "
                                   f"{a.get('env_config')}, not {tasks} with {env_config}; use another --out")
+            if bool(a.get("balance", False)) != balance:
+                was = "with" if a.get("balance") else "without"
+                raise DimwamError(f"--resume: {store_path} was collected {was} --balance (its seeds differ); "
+                                  f"resume it {was} --balance or use another --out")
             return store
         (out / BAGS_NAME).mkdir(parents=True, exist_ok=True)
         probe = out / ".write_test"
         probe.write_bytes(b"0" * 1024)
         probe.unlink()
-        return EpisodeStore.create(store_path, store_attrs(tasks, env_config))
+        return EpisodeStore.create(store_path, store_attrs(tasks, env_config, balance))
     except PermissionError as err:
         raise DimwamError(f"cannot write to {out} ({err.strerror}); choose a writable --out") from None
     except OSError as err:
         raise DimwamError(f"cannot write to {out} ({err.strerror}); free space or choose another --out") from None
 
 
-def plan_jobs(store: EpisodeStore, out: Path, tasks: list[str], seeds: list[int], env_config: dict) -> list[CollectJob]:
+def plan_jobs(store: EpisodeStore, out: Path, seeds: dict[str, list[int]], env_config: dict) -> list[CollectJob]:
     """Every (task, seed) not yet committed; stale bags of uncommitted seeds are removed so they are redone."""
     done = {(i["task"], int(i["seed"])) for i in store.infos()}
     jobs = []
-    for task in tasks:
-        for seed in seeds:
+    for task, task_seeds in seeds.items():
+        for seed in task_seeds:
             if (task, seed) in done:
                 continue
             bag = out / BAGS_NAME / bag_name(task, seed)
@@ -111,18 +115,20 @@ def plan_jobs(store: EpisodeStore, out: Path, tasks: list[str], seeds: list[int]
     return jobs
 
 
-def collect(out: Path, tasks: list[str], seeds: list[int], env_config: dict, workers: int = 1,
+def collect(out: Path, seeds: dict[str, list[int]], env_config: dict, workers: int = 1,
             resume: bool = False, on_episode: Callable[[dict], None] | None = None,
-            on_plan: Callable[[int], None] | None = None) -> EpisodeStore:
-    """Collect every (task, seed) into `out/`; returns the store. `on_plan(n)` runs once with the number of
-    episodes still to collect (fewer on --resume), `on_episode(info)` after each commit."""
+            on_plan: Callable[[int], None] | None = None, balance: bool = False) -> EpisodeStore:
+    """Collect every task's seeds (`seeds`: task -> seeds, in order) into `out/`; returns the store. `balance`
+    only records (and on --resume checks) that the seeds were chosen by `balanced_seeds`. `on_plan(n)` runs once
+    with the number of episodes still to collect (fewer on --resume), `on_episode(info)` after each commit."""
+    tasks = list(seeds)
     check_rendering()
     out = Path(out)
     if not resume and out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()):
         raise DimwamError(f"{out} exists and is not empty; pass --resume to continue it or choose another --out")
     with exclusive(out):
-        store = open_output(Path(out), tasks, env_config, resume)
-        jobs = plan_jobs(store, Path(out), tasks, seeds, env_config)
+        store = open_output(Path(out), tasks, env_config, resume, balance)
+        jobs = plan_jobs(store, Path(out), seeds, env_config)
         if on_plan is not None:
             on_plan(len(jobs))
         for _, rec in _results(jobs, workers):

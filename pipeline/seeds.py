@@ -39,6 +39,34 @@ def train_seeds(n: int, start: int = 0, rank: int = 0, world: int = 1) -> list[i
     return [s for j, s in enumerate(range(start, start + n)) if j % world == rank]
 
 
+def balanced_seeds(n: int, start: int, value_of, values: tuple, rank: int = 0, world: int = 1) -> list[int]:
+    """This rank's share of n demonstration seeds, from `start` upward, chosen so that every value of the memory
+    variable is the answer of n // len(values) or one more of them (`dimwam collect --balance`).
+
+    A seed is taken while its value (`value_of(seed)`, read from the seed alone) has fewer seeds than its quota
+    (n // k, one more for the first n % k values); each seed still fixes its whole episode, and the list depends
+    only on (n, start), so `--resume` and every rank see the same one. Why: a model trained on a lopsided draw
+    can score above chance by always choosing the commoner answer (docs/results.md, session 9).
+    """
+    train_seeds(n, start)  # the same checks on n and start
+    k = len(values)
+    quota = {v: n // k + (i < n % k) for i, v in enumerate(values)}
+    counts = dict.fromkeys(values, 0)
+    chosen, seed = [], start
+    while len(chosen) < n:
+        if seed >= EVAL_SEED_BASE:
+            raise DimwamError(f"--balance ran out of demonstration seeds below {EVAL_SEED_BASE} from --seed {start}; "
+                              "choose a smaller --seed")
+        v = value_of(seed)
+        if v not in counts:
+            raise DimwamError(f"seed {seed} gives the memory value {v!r}, which is not one of {values}")
+        if counts[v] < quota[v]:
+            counts[v] += 1
+            chosen.append(seed)
+        seed += 1
+    return [s for j, s in enumerate(chosen) if j % world == rank]
+
+
 def eval_seeds(n: int, start: int = 0, rank: int = 0, world: int = 1) -> list[int]:
     """This rank's share of the evaluation seeds EVAL_SEED_BASE+start .. +n-1."""
     if n <= 0:

@@ -519,11 +519,17 @@ class EpisodeStore:
         tasks = Counter(str(info.get("task", attrs.get("task", "?"))) for info in infos)
         cameras = attrs.get("cameras") or [k[len("image_"):] for k in self.frame_keys if k.startswith("image_")]
         has_latents = self.has(LATENT)
+        answers: dict[str, Counter] = {}  # per task, episodes per value of its memory variable
+        for info in infos:
+            if "value" in info:
+                answers.setdefault(str(info.get("task", "?")), Counter())[json.dumps(info["value"])] += 1
         return {
             "episodes": self.n_episodes,
             "frames": self.n_frames,
             "steps": self.n_steps,
             "tasks": dict(tasks),
+            "answers": {t: dict(sorted(c.items())) for t, c in answers.items()},
+            "balance": bool(attrs.get("balance", False)),
             "success_rate": float(succ.mean()) if len(succ) else None,
             "seeds": self.seeds().tolist(),
             "cameras": list(cameras),

@@ -6,7 +6,7 @@ from typing import List
 
 import typer
 
-from pipeline.seeds import rank_world, train_seeds
+from pipeline.seeds import balanced_seeds, rank_world, train_seeds
 from stages.progress import Progress
 
 
@@ -20,6 +20,8 @@ def collect(
     image_size: int = typer.Option(64, "--image-size", help="Camera resolution in pixels (square)."),
     cameras: str = typer.Option("head,front", "--cameras", help="Comma-separated cameras: head, front, wrist."),
     frame_stride: int = typer.Option(4, "--frame-stride", help="Render one frame every this many control steps."),
+    balance: bool = typer.Option(False, "--balance", help="Choose seeds from --seed upward so that every answer "
+                                 "(memory value) has an equal share of each task's episodes."),
 ):
     """Run the scripted expert of each task and record every episode.
 
@@ -28,25 +30,29 @@ def collect(
     (torchrun, Slurm arrays) each rank collects its share of the seeds into OUT/rank<r>/.
     """
     from pipeline.collect import collect as run
-    from pipeline.tasks import resolve_tasks
+    from pipeline.tasks import resolve_tasks, task_class
     from pipeline.tasks.base import EnvConfig
 
     tasks = resolve_tasks(task)
     rank, world = rank_world()
-    seeds = train_seeds(episodes, seed, rank, world)
+    if balance:
+        seeds = {t: balanced_seeds(episodes, seed, task_class(t).value_for_seed, task_class(t).memory_values(),
+                                   rank, world) for t in tasks}
+    else:
+        seeds = dict.fromkeys(tasks, train_seeds(episodes, seed, rank, world))
     if world > 1:
         out = out / f"rank{rank}"
     env_config = EnvConfig(cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()),
                            image_size=image_size, frame_stride=frame_stride).to_dict()
     wins = []  # this run's episodes
-    with Progress(len(tasks) * len(seeds), "collect", "ep") as progress:
+    with Progress(sum(map(len, seeds.values())), "collect", "ep") as progress:
         def tick(info):
             wins.append(info["success"])
             progress.advance(postfix={"task": info["task"], "seed": info["seed"],
                                       "success": f"{sum(wins)}/{len(wins)}"})
 
-        store = run(out, tasks, seeds, env_config, workers=workers, resume=resume, on_episode=tick,
-                    on_plan=progress.plan)
+        store = run(out, seeds, env_config, workers=workers, resume=resume, on_episode=tick,
+                    on_plan=progress.plan, balance=balance)
     s = store.summary()
     typer.echo(f"{out}: {s['episodes']} episodes, {s['steps']} steps, {s['frames']} frames, "
                f"success {s['success_rate']:.0%}")

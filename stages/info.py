@@ -42,6 +42,9 @@ def info(
         typer.echo(f"episodes  {s['episodes']}  (steps {s['steps']}, frames {s['frames']})")
         typer.echo(f"tasks     " + ", ".join(f"{t} ×{n}" for t, n in s["tasks"].items()))
         typer.echo(f"success   {rate}")
+        for t, counts in s["answers"].items():
+            typer.echo(f"answers   {t}: " + ", ".join(f"{v} ×{n}" for v, n in counts.items())
+                       + ("  (--balance)" if s["balance"] else ""))
         typer.echo(f"seeds     {span} ({len(set(seeds))} distinct)")
         typer.echo(f"cameras   {', '.join(s['cameras'])}")
         typer.echo(f"latents   {'yes, encoder ' + str(s['encoder_id']) if s['has_latents'] else 'no (run `dimwam encode`)'}")

@@ -7,6 +7,7 @@ subprocess costs only the interpreter start-up.
 from __future__ import annotations
 
 import json
+from collections import Counter
 import os
 import shutil
 
@@ -14,7 +15,8 @@ import pytest
 import typer
 
 from pipeline.collect import BAGS_NAME, STORE_NAME
-from pipeline.seeds import EVAL_SEED_BASE
+from pipeline.errors import DimwamError
+from pipeline.seeds import EVAL_SEED_BASE, balanced_seeds
 from pipeline.store import EpisodeStore
 from pipeline.tasks import TASK_NAMES
 from stages.cli import COMMANDS, app
@@ -73,6 +75,44 @@ def test_seeds_in_the_evaluation_range_are_refused(cli, user_error, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_balanced_seeds_split_the_answers_evenly():
+    """n // k seeds per value (one more for the first n % k values), taken in seed order from --seed, the
+    same list every time; ranks shard it without overlap; a range without enough seeds of a value is refused."""
+    value_of = lambda s: (s * 7 + s // 3) % 3  # noqa: E731 - a lopsided stand-in for a task's draw
+    seeds = balanced_seeds(11, 5, value_of, (0, 1, 2))
+    assert seeds == sorted(seeds) and seeds[0] >= 5 and len(set(seeds)) == 11
+    assert sorted(Counter(map(value_of, seeds)).values()) == [3, 4, 4]
+    assert [value_of(s) for s in seeds].count(2) == 3  # the last value gets the short share
+    assert balanced_seeds(11, 5, value_of, (0, 1, 2)) == seeds
+    shards = [balanced_seeds(11, 5, value_of, (0, 1, 2), rank=r, world=3) for r in range(3)]
+    assert sorted(sum(shards, [])) == seeds
+    with pytest.raises(DimwamError, match="ran out of demonstration seeds"):
+        balanced_seeds(2, EVAL_SEED_BASE - 5, lambda s: 0, (0, 1))
+    with pytest.raises(DimwamError, match="not one of"):
+        balanced_seeds(2, 0, lambda s: 7, (0, 1))
+
+
+def test_balanced_collection_holds_each_answer_equally(cli, user_error, tmp_path):
+    """`collect --balance` on rearrange_blocks: two episodes, one per mat, from the first seeds that give each;
+    the dataset records the choice, and resuming it without --balance is refused with nothing lost."""
+    from pipeline.tasks import task_class
+
+    cls = task_class("rearrange_blocks")
+    out = tmp_path / "o"
+    p = _collect(cli, out, "--balance", task="rearrange_blocks", n=2)
+    assert p.returncode == 0, p.stderr[-2000:]
+    store = EpisodeStore.open(out / STORE_NAME)
+    infos = store.infos()
+    assert sorted(i["value"] for i in infos) == [0, 1]
+    assert [i["seed"] for i in infos] == balanced_seeds(2, 0, cls.value_for_seed, cls.memory_values())
+    assert store.attrs["balance"] is True
+    shown = cli("info", out)
+    assert shown.returncode == 0 and "answers   rearrange_blocks: 0 ×1, 1 ×1  (--balance)" in shown.stdout, shown.stdout
+    before = _snapshot(out)
+    user_error(_collect(cli, out, "--resume", task="rearrange_blocks", n=2), "with --balance", "--resume")
+    _assert_untouched(out, before)
+
+
 def _snapshot(out):
     store = EpisodeStore.open(out / STORE_NAME)
     return store.n_episodes, store.seeds().tolist(), sorted(p.name for p in (out / BAGS_NAME).iterdir())
@@ -104,6 +144,12 @@ def test_non_empty_out_without_resume_is_refused(cli, user_error, tmp_path, coll
 def test_resume_of_another_task_or_config_is_refused(cli, user_error, collected_copy, extra, needle):
     before = _snapshot(collected_copy)
     user_error(_collect(cli, collected_copy, "--resume", *extra), "--resume", needle, "another --out")
+    _assert_untouched(collected_copy, before)
+
+
+def test_resume_with_balance_of_an_unbalanced_collection_is_refused(cli, user_error, collected_copy):
+    before = _snapshot(collected_copy)  # its seeds are 0.., not chosen by answer
+    user_error(_collect(cli, collected_copy, "--resume", "--balance", task="all"), "without --balance", "--resume")
     _assert_untouched(collected_copy, before)
 
 

@@ -71,6 +71,9 @@ def test_collected_dataset_has_every_task_once(collected, cli):
     assert s["episodes"] == len(TASK_NAMES) and s["tasks"] == {t: 1 for t in TASK_NAMES}
     assert s["seeds"] == [0] * len(TASK_NAMES) and s["success_rate"] == 1.0
     assert s["problems"] == []
+    # each task's one episode (seed 0) under its answer, as `dimwam info` lists them
+    assert s["answers"] == {t: {json.dumps(task_class(t).value_for_seed(0)): 1} for t in TASK_NAMES}
+    assert s["balance"] is False
     store = _store(collected)
     assert s["frames"] == store.n_frames > 0
     a = store.attrs

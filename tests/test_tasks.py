@@ -158,6 +158,19 @@ def test_one_instruction_for_every_variant(runs):
     assert len(values) >= 2, f"{runs.name}: 16 seeds gave only the memory value(s) {values}"
 
 
+def test_value_for_seed_is_the_episodes_memory_value(runs):
+    """`value_for_seed` (what `collect --balance` chooses seeds by) reads, without a simulator, the value that
+    resetting the env to that seed gives, and it is one of `memory_values()`; over 24 seeds every value occurs."""
+    cls, env = task_class(runs.name), runs.env
+    seen = set()
+    for seed in range(24):
+        env.reset_episode(seed)
+        assert cls.value_for_seed(seed) == env.memory_value(), f"{runs.name} seed {seed}"
+        assert env.memory_value() in cls.memory_values()
+        seen.add(env.memory_value())
+    assert seen == set(cls.memory_values()), (runs.name, seen)
+
+
 def test_instruction_in_episode_info_is_the_same(runs):
     assert {rec.info["instruction"] for rec in runs.recs.values()} == {task_class(runs.name).instruction}
 

@@ -216,6 +216,19 @@ class MemoryTaskEnv(ManipulationEnv):
         """The episode's value of the memory variable (a task whose variant names it otherwise overrides this)."""
         return self.variant[self.memory_variable]
 
+    @classmethod
+    def memory_values(cls) -> tuple:
+        """Every value the memory variable can take (a task whose values are not 0 .. n_choices-1 overrides this)."""
+        return tuple(range(cls.n_choices))
+
+    @classmethod
+    def value_for_seed(cls, seed: int):
+        """The memory variable's value in the episode `seed` fixes, without building a simulator: the variant is
+        drawn first from the seed's generator (`reset_episode`), and no task's `sample_variant` reads the scene."""
+        task = object.__new__(cls)
+        task.variant = task.sample_variant(np.random.default_rng(int(seed)))
+        return task.memory_value()
+
     def memory_info(self) -> dict:
         """Memory variable value, chance (1 / n_choices), evidence interval [0, end) and the step of the first
         "decision" event (None before it), for the episode metadata and `dimwam audit`."""

@@ -30,6 +30,10 @@ class PressButton(MemoryTaskEnv):
     def sample_variant(self, rng):
         return {"count": int(rng.integers(1, len(LAMPS) + 1))}
 
+    @classmethod
+    def memory_values(cls):
+        return tuple(range(1, len(LAMPS) + 1))
+
     def place_variant(self):
         self.cue_off_step = None
         for i in range(len(LAMPS)):

@@ -142,6 +142,10 @@ class SwapBlocks(MemoryTaskEnv):
     def memory_value(self):
         return self.variant["layout"]  # the start layout, 0-5 (memory_variable "start_layout")
 
+    @classmethod
+    def memory_values(cls):
+        return tuple(range(len(LAYOUTS)))
+
     def _move(self, c, k, block, pad):
         """Move k (0-2): `block` onto `pad`, at the pose drawn for this move."""
         v = self.variant
