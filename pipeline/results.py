@@ -48,6 +48,15 @@ def summarize(outcomes: list[dict]) -> list[dict]:
         if kc:
             right = sum(e.get("choice") is not None and e["choice"] == e.get("value") for e in eps)
             row.update(choice_acc=right / n, chance=1.0 / kc)
+            # per answer (value of the memory variable): its rollouts and the choices they made (None: none made).
+            # A model that always chooses the same way shows here at once, where choice_acc looks like chance.
+            by_value = defaultdict(list)
+            for e in eps:
+                by_value[json.dumps(e.get("value"))].append(e.get("choice"))
+            order = lambda text: (text == "null", len(text), text)  # noqa: E731 - 2 before 10, none last
+            row["choices_by_value"] = {
+                v: dict(sorted(((json.dumps(c), cs.count(c)) for c in set(cs)), key=lambda kv: order(kv[0])))
+                for v, cs in sorted(by_value.items(), key=lambda kv: order(kv[0]))}
         rows.append(row)
     return rows
 
@@ -90,6 +99,19 @@ def detail_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def choices_table(rows: list[dict]) -> str:
+    """Per model, task with a discrete memory variable, and answer: rollouts, how many chose, how many chose
+    right, and every choice made ("none": the rollout never got to choose)."""
+    lines = ["| Model | Task | Answer | n | Chose | Right | Choices made |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for v, made in r.get("choices_by_value", {}).items():
+            n = sum(made.values())
+            chose = n - made.get("null", 0)
+            cells = " · ".join(f"{'none' if c == 'null' else c}: {k}" for c, k in made.items())
+            lines.append(f"| {r['model']} | {r['task']} | {v} | {n} | {chose} | {made.get(v, 0)} | {cells} |")
+    return "\n".join(lines)
+
+
 def stages_table(rows: list[dict]) -> str:
     """Per model and task: how many rollouts completed 0, 1, 2, ... stages (the stages in order, named where the
     task's are fixed): where the models stop, which SSR averages away."""
@@ -116,5 +138,7 @@ def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
         "## Full-task success rate (%), 95% Wilson interval\n\n" + success_table(rows)
         + f"\n\nn is small (at most {n} rollouts per cell): differences inside the intervals are not evidence.\n\n"
         "## Stage success and memory choice\n\n" + detail_table(rows) + "\n\n"
-        "## Where the rollouts stop\n\n" + stages_table(rows) + "\n")
+        "## Where the rollouts stop\n\n" + stages_table(rows) + "\n"
+        + ("\n## Memory choice, by answer\n\n" + choices_table(rows) + "\n" if any("choices_by_value" in r for r in rows)
+           else ""))
     return rows

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.errors import DimwamError
 from pipeline.evaluate import merge_runs, read_rollouts
-from pipeline.results import detail_table, stages_table, success_table, summarize, wilson, write_results
+from pipeline.results import choices_table, detail_table, stages_table, success_table, summarize, wilson, write_results
 
 Z2 = 1.96 ** 2
 
@@ -141,6 +141,25 @@ def test_stages_table_counts_where_rollouts_stop(outcomes):
              dict(_o("A", "press_button", "M(n)", True, 4, n_stages=4), stage_names=["p1", "p2", "p3", "c"])]
     [r] = summarize(mixed)
     assert r["stages_hist"] == [0, 1, 0, 0, 1] and "stage_names" not in r
+
+
+def test_choices_table_shows_each_answers_choices(outcomes, tmp_path):
+    """Per answer: rollouts, how many chose, how many right, and the choices made (none last, 2 before 10); a
+    model that always takes the same option shows as one choice under every answer."""
+    rows = {(r["model"], r["task"]): r for r in summarize(outcomes)}
+    assert rows[("A", "put_back_block")]["choices_by_value"] == {"0": {"2": 1}, "1": {"1": 1}, "3": {"3": 1, "null": 1}}
+    assert "choices_by_value" not in rows[("A", "press_button")]
+    constant = [_o("C", "rearrange_blocks", "M(1)", v == 1, 2, n_stages=2, choice=1, value=v, n_choices=2)
+                for v in (0, 1, 1, 0, 1)] + [_o("C", "rearrange_blocks", "M(1)", False, 0, n_stages=2, value=0, n_choices=2)]
+    table = choices_table(summarize(constant))
+    assert _line(table, "C | rearrange_blocks | 0")[3:] == ["3", "2", "0", "1: 2 · none: 1"]
+    assert _line(table, "C | rearrange_blocks | 1")[3:] == ["3", "3", "3", "1: 3"]
+    many = [_o("D", "press_button", "M(n)", False, 1, choice=c, value=1, n_choices=3) for c in (10, 2, None, 2)]
+    assert _line(choices_table(summarize(many)), "D | press_button | 1")[3:] == ["4", "3", "0", "2: 2 · 10: 1 · none: 1"]
+    md = (write_results(tmp_path / "out", constant) and (tmp_path / "out" / "results.md").read_text())
+    assert "## Memory choice, by answer" in md and "| C | rearrange_blocks | 1 | 3 | 3 | 3 | 1: 3 |" in md
+    write_results(tmp_path / "none", [o for o in outcomes if o["task"] == "press_button"])
+    assert "Memory choice" not in (tmp_path / "none" / "results.md").read_text()  # no discrete variable, no table
 
 
 # --- rollouts.jsonl: reading, repairing, merging runs (`dimwam results`) -----------------------------------
