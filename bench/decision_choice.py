@@ -22,6 +22,9 @@ the memory variable, the mean demonstrated motion at the decision. Two measures,
 - AUC: whether the predicted motion carries the value at all, whatever its bias: per pair of values (a, b), the
   probability that an episode of value b projects further along the reference direction c_b - c_a than one of
   value a (0.5: nothing; 1: always), averaged over the pairs, with a 95% bootstrap interval over the episodes.
+Where two values send the expert the same way at the decision, score them as one answer with --same (repeatable):
+press_button's decision (after the first press: confirm on green, or press red again) splits count 1 from
+counts 2 and 3, so `--same 2,3` (one answer, named 2).
 The first row scores HELDOUT's own demonstrated motion the same way (the ceiling: how well the reference
 separates the options at all). A model without memory cannot know the answer at the decision; one whose memory
 holds it does better than chance and than AUC 0.5.
@@ -47,6 +50,15 @@ def demonstrations(data: str, n: int | None, frame_subsample: int):
         raise SystemExit(f"{data}: episodes without a decision_step or memory value (seeds {missing[:3]}...): "
                          "this task has no single discrete decision to score")
     return pairs[:n]
+
+
+def merge_values(pairs, same: list[str]):
+    """The (Episode, info) pairs with each --same group's values ("2,3") replaced by the group's first value."""
+    to = {}
+    for group in same:
+        vals = [int(v) for v in group.split(",")]
+        to.update({v: vals[0] for v in vals})
+    return [(e, dict(i, value=to.get(int(i["value"]), int(i["value"])))) for e, i in pairs]
 
 
 def decision_motion(actions: np.ndarray, decision_step: int, J: int, S: int, ends: dict | None = None) -> np.ndarray:
@@ -111,6 +123,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=None, help="score the first N of HELDOUT (default: all)")
     ap.add_argument("--segments", type=int, default=1, help="decisions from the decision step on")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale`")
+    ap.add_argument("--same", action="append", default=[], metavar="A,B",
+                    help="values the expert answers alike at the decision, scored as one (e.g. press_button: 2,3)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     S = args.segments
@@ -121,8 +135,8 @@ def main():
         n = run.frame_subsample[next(iter(run.frame_subsample))]
         J = model.cfg.backbone.actions_per_segment
         if (n, J) not in loaded:
-            ref = demonstrations(args.ref, None, n)
-            held = demonstrations(args.heldout, args.episodes, n)
+            ref = merge_values(demonstrations(args.ref, None, n), args.same)
+            held = merge_values(demonstrations(args.heldout, args.episodes, n), args.same)
             overlap = {e.seed for e, _ in ref} & {e.seed for e, _ in held}
             if overlap:
                 raise SystemExit(f"{args.heldout} shares seeds {sorted(overlap)[:3]} with {args.ref}: collect the "

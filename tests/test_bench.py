@@ -92,3 +92,13 @@ def test_decision_choice_auc_sees_information_a_biased_choice_hides():
     assert lo == hi == 1.0
     assert decision_choice.auc(np.ones((6, 2)), truth, c) == 0.5
     assert decision_choice.auc(-biased, truth, c) == 0.0
+
+
+def test_decision_choice_same_scores_values_answered_alike_as_one():
+    """--same 2,3: press_button's counts 2 and 3 both press red again at the first decision, so they are one
+    answer (named 2); other values, and the episodes, are left as they were."""
+    pairs = [(SimpleNamespace(seed=s), {"value": v, "decision_step": 8}) for s, v in enumerate((1, 2, 3, 3))]
+    merged = decision_choice.merge_values(pairs, ["2,3"])
+    assert [i["value"] for _, i in merged] == [1, 2, 2, 2]
+    assert [e.seed for e, _ in merged] == [0, 1, 2, 3] and [i["value"] for _, i in pairs] == [1, 2, 3, 3]
+    assert decision_choice.merge_values(pairs, []) == pairs
