@@ -21,7 +21,12 @@ the memory variable, the mean demonstrated motion at the decision. Two measures,
   others);
 - AUC: whether the predicted motion carries the value at all, whatever its bias: per pair of values (a, b), the
   probability that an episode of value b projects further along the reference direction c_b - c_a than one of
-  value a (0.5: nothing; 1: always), averaged over the pairs, with a 95% bootstrap interval over the episodes.
+  value a (0.5: nothing; 1: always), averaged over the pairs, with a 95% bootstrap interval over the episodes;
+- shift: how far apart the values' mean predicted motions lie along the same directions, as a fraction of the
+  reference's own distance (0: no difference; 1: as far apart as the demonstrations), with the same interval.
+  Read the AUC beside it: every episode is predicted with the same noise draws, so where the episodes differ
+  only by what lies outside the window, a minute difference in the predictions (information reaching past the
+  window through the KV cache, docs/design.md) ranks them perfectly.
 Where two values send the expert the same way at the decision, score them as one answer with --same (repeatable):
 press_button's decision (after the first press: confirm on green, or press red again) splits count 1 from
 counts 2 and 3, so `--same 2,3` (one answer, named 2).
@@ -98,14 +103,29 @@ def auc(xs: np.ndarray, truth: np.ndarray, centres: dict) -> float:
     return float(np.mean(out)) if out else float("nan")
 
 
-def auc_interval(xs, truth, centres, draws: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """95% bootstrap interval of `auc`, the episodes resampled within each value."""
+def shift(xs: np.ndarray, truth: np.ndarray, centres: dict) -> float:
+    """Mean over the pairs of values a < b of how far the value-b episodes' mean motion lies from the value-a
+    ones' along centres[b] - centres[a], as a fraction of that distance (1: as far apart as the demonstrations'
+    means; 0: no difference). The size of the effect, where `auc` says only whether there is one."""
+    out = []
+    for a in centres:
+        for b in centres:
+            if a < b and (truth == a).any() and (truth == b).any():
+                u = centres[b] - centres[a]
+                s = xs @ u / float(u @ u)
+                out.append(float(s[truth == b].mean() - s[truth == a].mean()))
+    return float(np.mean(out)) if out else float("nan")
+
+
+def interval(stat, xs, truth, centres, draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% bootstrap interval of stat(xs, truth, centres) (`auc`, `shift`), the episodes resampled within each
+    value."""
     rng = np.random.default_rng(seed)
     groups = [np.flatnonzero(truth == v) for v in np.unique(truth)]
     stats = []
     for _ in range(draws):
         idx = np.concatenate([rng.choice(g, len(g)) for g in groups])
-        stats.append(auc(xs[idx], truth[idx], centres))
+        stats.append(stat(xs[idx], truth[idx], centres))
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
@@ -158,17 +178,20 @@ def main():
             xs.append(decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S, ends))
         rows.append((ck, step, held, xs, c, chance))
 
-    print("| Source | Step | Episodes | Right | Accuracy % [95% CI] | Chance % | Right, by value | AUC [95% CI] |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| Source | Step | Episodes | Right | Accuracy % [95% CI] | Chance % | Right, by value | AUC [95% CI] "
+          "| Shift [95% CI] |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for src, step, held, xs, c, chance in rows:
         truth = np.array([int(i["value"]) for _, i in held])
         said = np.array([nearest(x, c) for x in xs])
         n, k = len(truth), int((said == truth).sum())
         lo, hi = wilson(k, n)
         by = " · ".join(f"{v}: {int(((said == v) & (truth == v)).sum())}/{int((truth == v).sum())}" for v in np.unique(truth))
-        a, (alo, ahi) = auc(np.array(xs), truth, c), auc_interval(np.array(xs), truth, c)
+        x = np.array(xs)
+        a, (alo, ahi) = auc(x, truth, c), interval(auc, x, truth, c)
+        sh, (slo, shi) = shift(x, truth, c), interval(shift, x, truth, c)
         print(f"| {src} | {step} | {n} | {k} | {100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | {chance:.1f} | {by} "
-              f"| {a:.2f} [{alo:.2f}, {ahi:.2f}] |")
+              f"| {a:.2f} [{alo:.2f}, {ahi:.2f}] | {sh:.3g} [{slo:.3g}, {shi:.3g}] |")
 
 
 if __name__ == "__main__":

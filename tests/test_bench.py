@@ -5,6 +5,7 @@ import sys
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from pipeline.bag import BagReader, find_bags
@@ -88,7 +89,7 @@ def test_decision_choice_auc_sees_information_a_biased_choice_hides():
     biased = np.array([[0.2, 0.0]] * 3 + [[0.6, 0.0]] * 3)
     assert [decision_choice.nearest(x, c) for x in biased] == [1] * 6
     assert decision_choice.auc(biased, truth, c) == 1.0
-    lo, hi = decision_choice.auc_interval(biased, truth, c, draws=200)
+    lo, hi = decision_choice.interval(decision_choice.auc, biased, truth, c, draws=200)
     assert lo == hi == 1.0
     assert decision_choice.auc(np.ones((6, 2)), truth, c) == 0.5
     assert decision_choice.auc(-biased, truth, c) == 0.0
@@ -102,3 +103,18 @@ def test_decision_choice_same_scores_values_answered_alike_as_one():
     assert [i["value"] for _, i in merged] == [1, 2, 2, 2]
     assert [e.seed for e, _ in merged] == [0, 1, 2, 3] and [i["value"] for _, i in pairs] == [1, 2, 3, 3]
     assert decision_choice.merge_values(pairs, []) == pairs
+
+
+def test_decision_choice_shift_measures_the_size_that_auc_ignores():
+    """Predictions a hair apart rank perfectly (AUC 1) but shift by almost nothing; the demonstrations' own
+    centres shift by exactly 1; reversed motion by -1."""
+    c = {0: np.array([-1.0, 0.0]), 1: np.array([1.0, 0.0])}
+    truth = np.array([0, 0, 1, 1])
+    hair = np.array([[0.5, 0.0], [0.5, 0.0], [0.5 + 1e-5, 0.0], [0.5 + 1e-5, 0.0]])
+    assert decision_choice.auc(hair, truth, c) == 1.0
+    assert decision_choice.shift(hair, truth, c) == pytest.approx(1e-5 / 2)
+    exact = np.array([c[0], c[0], c[1], c[1]])
+    assert decision_choice.shift(exact, truth, c) == pytest.approx(1.0)
+    assert decision_choice.shift(-exact, truth, c) == pytest.approx(-1.0)
+    lo, hi = decision_choice.interval(decision_choice.shift, exact, truth, c, draws=100)
+    assert lo == pytest.approx(1.0) and hi == pytest.approx(1.0)
