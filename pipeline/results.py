@@ -26,6 +26,11 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def _json_order(text: str) -> tuple:
+    """Sort key of JSON-written values: integers by size (2 before 10), null ("none") last."""
+    return (text == "null", len(text), text)
+
+
 def summarize(outcomes: list[dict]) -> list[dict]:
     """Rows per (model, task) from raw per-rollout outcomes (keys: model, task, success, stages_done, n_stages,
     choice, value, n_choices)."""
@@ -53,10 +58,9 @@ def summarize(outcomes: list[dict]) -> list[dict]:
             by_value = defaultdict(list)
             for e in eps:
                 by_value[json.dumps(e.get("value"))].append(e.get("choice"))
-            order = lambda text: (text == "null", len(text), text)  # noqa: E731 - 2 before 10, none last
             row["choices_by_value"] = {
-                v: dict(sorted(((json.dumps(c), cs.count(c)) for c in set(cs)), key=lambda kv: order(kv[0])))
-                for v, cs in sorted(by_value.items(), key=lambda kv: order(kv[0]))}
+                v: dict(sorted(((json.dumps(c), cs.count(c)) for c in set(cs)), key=lambda kv: _json_order(kv[0])))
+                for v, cs in sorted(by_value.items(), key=lambda kv: _json_order(kv[0]))}
         rows.append(row)
     return rows
 
