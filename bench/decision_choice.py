@@ -143,6 +143,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=None, help="score the first N of HELDOUT (default: all)")
     ap.add_argument("--segments", type=int, default=1, help="decisions from the decision step on")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="as `dimwam replay --noise-scale`")
+    ap.add_argument("--draws", type=int, default=1, help="a row per checkpoint and noise draw 0..N-1 (each draw the "
+                    "same for every episode): whether the choice follows the draw")
     ap.add_argument("--same", action="append", default=[], metavar="A,B",
                     help="values the expert answers alike at the decision, scored as one (e.g. press_button: 2,3)")
     args = ap.parse_args()
@@ -168,15 +170,17 @@ def main():
             rows.append(("demonstrations (ceiling)", "-", held, xs, c, chance))
             loaded[(n, J)] = held, c, chance
         held, c, chance = loaded[(n, J)]
-        xs = []
-        for e, i in held:
-            d = int(i["decision_step"]) // J
-            ends = {k: a[0, -1].numpy() for k, _, a in decisions(model, e, d + S, start=d, noise_scale=args.noise_scale)}
-            if len(ends) < S:
-                raise SystemExit(f"seed {e.seed}: the episode ends {S - len(ends)} segments after its decision; "
-                                 "lower --segments")
-            xs.append(decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S, ends))
-        rows.append((ck, step, held, xs, c, chance))
+        for draw in range(args.draws):
+            xs = []
+            for e, i in held:
+                d = int(i["decision_step"]) // J
+                ends = {k: a[0, -1].numpy() for k, _, a in decisions(model, e, d + S, start=d, seed=draw,
+                                                                      noise_scale=args.noise_scale)}
+                if len(ends) < S:
+                    raise SystemExit(f"seed {e.seed}: the episode ends {S - len(ends)} segments after its decision; "
+                                     "lower --segments")
+                xs.append(decision_motion(e.actions.numpy(), int(i["decision_step"]), J, S, ends))
+            rows.append((ck if args.draws == 1 else f"{ck} (draw {draw})", step, held, xs, c, chance))
 
     print("| Source | Step | Episodes | Right | Accuracy % [95% CI] | Chance % | Right, by value | AUC [95% CI] "
           "| Shift [95% CI] |")

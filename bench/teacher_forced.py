@@ -42,12 +42,12 @@ def checkpoints_on(data: str, ckpts, episodes: int):
         yield ck, model, step, load_episodes(open_stores([data]), frame_subsample=lambda tmc: n)[:episodes]
 
 
-def decisions(model, episode, segments: int, action_history=None, start: int = 0, **predict):
+def decisions(model, episode, segments: int, action_history=None, start: int = 0, seed: int = 0, **predict):
     """Yield (k, latents, actions) of `StreamingPolicy.predict(**predict)` after real frame k, start <= k <
     segments (the frames before `start` are observed without predicting); action_history as
-    `WorldActionModel.stream`'s."""
+    `WorldActionModel.stream`'s; the noise from a generator seeded with `seed` (the same for every episode)."""
     J = model.cfg.backbone.actions_per_segment
-    pol, g = model.stream(episode.instruction, 1, action_history), torch.Generator().manual_seed(0)
+    pol, g = model.stream(episode.instruction, 1, action_history), torch.Generator().manual_seed(seed)
     for k in range(min(episode.latents.shape[0] - 1, segments)):
         pol.observe(episode.latents[k][None], None if k == 0 else episode.actions[(k - 1) * J:k * J][None])
         if k >= start:

@@ -553,10 +553,11 @@ def test_decision_choice_bench_on_held_out_demonstrations(run, cli, tmp_path):
         return subprocess.run([sys.executable, str(ROOT / "bench" / "decision_choice.py"), *map(str, args)],
                               capture_output=True, text=True, timeout=600, cwd=ROOT)
 
-    proc = bench(run.data, held, run.mem, run.base, "--segments", 2)
+    proc = bench(run.data, held, run.mem, run.base, "--segments", 2, "--draws", 2)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [r.split(" | ") for r in proc.stdout.splitlines() if r.startswith("| ")][1:]  # after the header
-    assert [r[0] for r in rows] == ["| demonstrations (ceiling)", f"| {run.mem}", f"| {run.base}"]
+    assert [r[0] for r in rows] == ["| demonstrations (ceiling)", *(f"| {ck} (draw {d})" for ck in (run.mem, run.base)
+                                                                     for d in (0, 1))]
     values = [EpisodeStore.open(d / "dataset.zarr").infos()[0]["value"] for d in (run.data, held)]
     assert all((r[2], r[3]) == ("1", str(int(values[0] == values[1]))) for r in rows), proc.stdout
     again = bench(run.data, run.data, run.mem)
