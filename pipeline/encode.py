@@ -45,9 +45,12 @@ def fit_frames(stores: list[EpisodeStore], limit: int = MAX_FIT_FRAMES, seed: in
 
 def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | None = None, force: bool = False,
                     progress: Callable[[int], None] | None = None, log: Callable[[str], None] = print,
-                    on_plan: Callable[[int], None] | None = None) -> dict:
+                    on_plan: Callable[[int], None] | None = None,
+                    fit_progress: Callable[[int, int, float], None] | None = None) -> dict:
     """Fit (or reuse) the encoder, then write latents into every store that lacks this encoder's. `on_plan(n)` runs
-    once the encoder is ready, with the number of frames still to encode; `progress(k)` after each k encoded."""
+    once the encoder is ready, with the number of frames still to encode; `progress(k)` after each k encoded.
+    While fitting, `fit_progress(step, steps, mse)` runs after every step (a bar); without it, `log` prints a line
+    every tenth of the fit."""
     from dimwam.encoder import ImageAutoencoder, fit
 
     from dimwam.config import get_preset
@@ -76,8 +79,12 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
         frames = fit_frames(stores)
         model = ImageAutoencoder(enc_cfg)
         log(f"fitting encoder on {len(frames)} frames x {frames.shape[1]} cameras ({fit_steps} steps)")
-        fitted = fit(model, frames, fit_steps, log=lambda step, loss: log(f"fit step {step}/{fit_steps}: mse {loss:.4f}"),
-                     log_every=max(1, fit_steps // 10))
+        if fit_progress is not None:
+            fitted = fit(model, frames, fit_steps, log=lambda step, loss: fit_progress(step + 1, fit_steps, loss),
+                         log_every=1)
+        else:
+            fitted = fit(model, frames, fit_steps, log=lambda step, loss: log(f"fit step {step}/{fit_steps}: mse {loss:.4f}"),
+                         log_every=max(1, fit_steps // 10))
         save_encoder(model, enc_path, {"fitted_on": [str(s.path) for s in stores], "preset": preset,
                                        "psnr": fitted.get("psnr")})
         log(f"saved encoder {enc_path} ({model.encoder_id})")

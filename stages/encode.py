@@ -25,6 +25,14 @@ def encode(
     from pipeline.encode import encode_datasets
 
     total = sum(s.n_frames for s in open_stores(dirs, need_latents=False))
-    with Progress(total, "encode", "frame") as progress:
+    with Progress(0, "fit encoder", "step") as fitting, Progress(total, "encode", "frame") as progress:
+        def fit_progress(step: int, steps: int, mse: float) -> None:
+            if fitting.bar is None:  # opened only when an encoder is fitted (not with --encoder or on a rerun)
+                fitting.total = steps
+                fitting.plan(steps)
+            fitting.advance(to=step, postfix={"mse": f"{mse:.4f}"})
+            if step == steps:
+                fitting.bar.close()
+
         encode_datasets(dirs, preset=preset, encoder=encoder, force=force, progress=progress.advance, log=tqdm.write,
-                        on_plan=progress.plan)
+                        on_plan=progress.plan, fit_progress=fit_progress)

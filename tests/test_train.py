@@ -47,6 +47,21 @@ def test_encode_writes_latents_and_is_a_noop_on_rerun(encoded):
     assert f"{n}/{n}" in p.stderr and f" 0/{n}" not in p.stderr, p.stderr
 
 
+def test_encoder_fit_shows_a_bar(encoded, tmp_path):
+    """Fitting the encoder (600 steps, minutes, on the default preset) shows a bar of its steps with the MSE,
+    then the encode bar; reusing an encoder opens no fit bar."""
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(encoded / "dataset.zarr", d / "dataset.zarr")
+    p = run_cli("encode", d, "--preset", "debug")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "fit encoder" in p.stderr and "30/30" in p.stderr and "mse=" in p.stderr, p.stderr
+    assert "fit step" not in p.stdout + p.stderr  # the bar replaces the lines
+    p = run_cli("encode", d, "--preset", "debug", "--force", "--encoder", encoded / "encoder")
+    assert p.returncode == 0 and "fit encoder" not in p.stderr, p.stderr[-2000:]
+
+
 def test_train_baseline_and_dimwam_write_checkpoints(encoded, tmp_path):
     for memory in ("none", None):
         ck = tmp_path / f"ck_{memory}"
