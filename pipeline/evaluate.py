@@ -190,35 +190,61 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
     return done
 
 
-def merge_runs(sources: list[Path], out: Path) -> list[dict]:
+def source_label(src: Path) -> str:
+    """A run's name in a --by-source table: its dir's name (for a rollouts.jsonl file, its stem unless that is
+    the default name, then the dir holding it)."""
+    src = Path(src)
+    if src.is_dir():
+        return src.name
+    return src.parent.name if src.name == ROLLOUTS else src.stem
+
+
+def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: list[str] | None = None) -> list[dict]:
     """The rollouts of several replay runs (output dirs or their rollouts.jsonl) as one run in `out`:
     OUT/rollouts.jsonl, then the tables (`pipeline.results.write_results`). Runs of different tasks, seeds or
     machines merge into one suite table; a rollout (model, task, seed) in two sources must be the same record
-    (same checkpoint and outcome), else a model name would mean two things in one table. Returns the records."""
+    (same checkpoint and outcome), else a model name would mean two things in one table. Returns the records.
+
+    by_source: each model is named after its run ("dimwam@RUN", `source_label`), so that runs of the same models
+    trained again (another training seed or dataset) sit side by side instead of being refused. tasks: keep only
+    these tasks' rollouts."""
     from pipeline.results import write_results
 
     paths = [Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src) for src in sources]
     target = Path(out) / ROLLOUTS
-    if target.exists() and not any(p.resolve() == target.resolve() for p in paths if p.exists()):
+    named = any(p.resolve() == target.resolve() for p in paths if p.exists())
+    if target.exists() and not named:
         raise DimwamError(f"{out} holds rollouts of its own, which this would replace; name it among the sources to "
                           "extend it, or choose another --out")
+    if by_source and named:
+        raise DimwamError(f"--by-source renames every model after its source, {out} among them; choose another --out")
+    labels = [source_label(src) for src in sources]
+    if by_source and len(set(labels)) < len(labels):
+        raise DimwamError(f"--by-source names models after their sources' names, and two are alike ({', '.join(labels)}); "
+                          "give runs with distinct names")
     merged: dict[tuple, tuple[dict, Path]] = {}
-    for src, path in zip(sources, paths):
+    for src, path, label in zip(sources, paths, labels):
         if not path.exists():
             raise DimwamError(f"{src}: no {ROLLOUTS} there; give replay output dirs (the --out of `dimwam replay`) "
                               f"or their {ROLLOUTS} files")
         for rec in read_rollouts(path):
+            if tasks and rec["task"] not in tasks:
+                continue
+            if by_source:
+                rec = {**rec, "model": f"{rec['model']}@{label}"}
             key = (rec["model"], rec["task"], rec["seed"])
             if key in merged:
                 old, where = merged[key]
                 same = all(old.get(k) == rec.get(k) for k in ("checkpoint", "success", "stages_done"))
                 if not same:
                     raise DimwamError(f"{key[0]} on {key[1]} seed {key[2]} is in both {where} and {path} with another "
-                                      "checkpoint or outcome; merge runs whose model names mean one checkpoint per task")
+                                      "checkpoint or outcome; merge runs whose model names mean one checkpoint per task, "
+                                      "or name models after their runs with --by-source")
                 continue
             merged[key] = (rec, path)
     if not merged:
-        raise DimwamError(f"no rollouts in {', '.join(map(str, sources))}; run `dimwam replay` first")
+        what = f" of {', '.join(tasks)}" if tasks else ""
+        raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
     with exclusive(out):
         tmp = target.with_name(ROLLOUTS + ".tmp")

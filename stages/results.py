@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 import typer
 
@@ -11,6 +11,9 @@ def results(
     sources: List[Path] = typer.Argument(..., help="Replay output dirs (the --out of `dimwam replay`) or their "
                                          "rollouts.jsonl files."),
     out: Path = typer.Option(..., "--out", "-o", help="Output dir: OUT/rollouts.jsonl, OUT/results.{md,csv,json}."),
+    by_source: bool = typer.Option(False, "--by-source", help="Name each model after its run (dimwam@RUN), to set "
+                                   "trainings of the same models side by side (e.g. training seeds)."),
+    task: Optional[List[str]] = typer.Option(None, "--task", help="Keep only this task's rollouts (repeatable)."),
 ):
     """Merge the rollouts of several `dimwam replay` runs and write the tables over all of them.
 
@@ -18,13 +21,14 @@ def results(
     small, so it can be kept (docs/runs/ in this repository) and the suite table rebuilt from the kept files.
     A rollout (model, task, seed) found in two sources must be the same record; a model name must mean one
     checkpoint per task. OUT may be one of the sources (it is read before it is rewritten); an OUT holding
-    rollouts that are not among the sources is refused, never replaced.
+    rollouts that are not among the sources is refused, never replaced. With --by-source the same model name may
+    come from several runs (each its own training): models are renamed MODEL@RUN, RUN the source's dir name.
 
     Reads: SOURCE/rollouts.jsonl. Writes: OUT/rollouts.jsonl (the merged records) and OUT/results.{md,csv,json}
     (as `dimwam replay`). Rollout bags are not copied: `dimwam analyze` wants the replay dir itself.
     """
     from pipeline.evaluate import merge_runs
 
-    records = merge_runs(sources, out)
+    records = merge_runs(sources, out, by_source=by_source, tasks=task or None)
     typer.echo(f"{len(records)} rollouts from {len(sources)} source(s) -> {out}", err=True)
     typer.echo((out / "results.md").read_text())

@@ -230,3 +230,40 @@ def test_merge_runs_refuses_one_name_for_two_checkpoints_and_empty_or_missing_so
         merge_runs([tmp_path / "nowhere"], tmp_path / "o")
     with pytest.raises(DimwamError, match="no rollouts in"):
         merge_runs([_write(tmp_path / "e.jsonl", [])], tmp_path / "o")
+
+
+def test_merge_runs_by_source_sets_trainings_of_one_model_side_by_side(tmp_path):
+    """Two trainings of the same models (another training seed) share model names and evaluation seeds: a plain
+    merge refuses them, --by-source names each model after its run; --task keeps one task's rollouts."""
+    seed0 = _write(tmp_path / "seed0" / "rollouts.jsonl",
+                   [_rec(m, t, s, m == "dimwam" and s == 0, ckpt="s0") for m in ("dimwam", "lingbot-va")
+                    for t in ("put_back_block", "swap_blocks") for s in range(2)])
+    seed1 = _write(tmp_path / "seed1.jsonl", [_rec(m, "put_back_block", s, False, ckpt="s1")
+                                              for m in ("dimwam", "lingbot-va") for s in range(2)])
+    with pytest.raises(DimwamError, match="--by-source"):
+        merge_runs([seed0.parent, seed1], tmp_path / "plain")
+    out = tmp_path / "both"
+    recs = merge_runs([seed0.parent, seed1], out, by_source=True, tasks=["put_back_block"])
+    assert sorted({r["model"] for r in recs}) == ["dimwam@seed0", "dimwam@seed1", "lingbot-va@seed0", "lingbot-va@seed1"]
+    assert {r["task"] for r in recs} == {"put_back_block"} and len(recs) == 8
+    rows = {r["model"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
+    assert rows["dimwam@seed0"]["sr"] == 0.5 and rows["dimwam@seed1"]["sr"] == 0.0
+    header = (out / "results.md").read_text().splitlines()[2]
+    assert "dimwam@seed0" in header and "lingbot-va@seed1" in header, header
+    before = (out / "rollouts.jsonl").read_text()
+    with pytest.raises(DimwamError, match="choose another --out"):  # it would rename the renamed models again
+        merge_runs([out, seed1], out, by_source=True)
+    assert (out / "rollouts.jsonl").read_text() == before
+    with pytest.raises(DimwamError, match="two are alike"):
+        merge_runs([seed0.parent, _write(tmp_path / "x" / "seed0" / "rollouts.jsonl", [])], tmp_path / "o", by_source=True)
+    with pytest.raises(DimwamError, match="no rollouts of press_button in"):
+        merge_runs([seed0.parent], tmp_path / "o", tasks=["press_button"])
+
+
+def test_results_cli_by_source_and_task(cli, user_error, tmp_path):
+    a = _write(tmp_path / "a" / "rollouts.jsonl", [_rec("dimwam", t, 0, True, ckpt="a") for t in ("put_back_block", "swap_blocks")])
+    b = _write(tmp_path / "b" / "rollouts.jsonl", [_rec("dimwam", "put_back_block", 0, False, ckpt="b")])
+    user_error(cli("results", a.parent, b.parent, "--out", tmp_path / "o"), "--by-source")
+    proc = cli("results", a.parent, b.parent, "--by-source", "--task", "put_back_block", "--out", tmp_path / "o")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "dimwam@a" in proc.stdout and "dimwam@b" in proc.stdout and "swap_blocks" not in proc.stdout
