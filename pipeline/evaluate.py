@@ -207,17 +207,12 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
 
     by_source: each model is named after its run ("dimwam@RUN", `source_label`), so that runs of the same models
     trained again (another training seed or dataset) sit side by side instead of being refused. tasks: keep only
-    these tasks' rollouts."""
+    these tasks' rollouts. An OUT that already holds rollouts is rewritten only if every one of them is among the
+    merged records (a rerun of the same merge, or OUT named among the sources), so nothing in it is lost."""
     from pipeline.results import write_results
 
     paths = [Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src) for src in sources]
     target = Path(out) / ROLLOUTS
-    named = any(p.resolve() == target.resolve() for p in paths if p.exists())
-    if target.exists() and not named:
-        raise DimwamError(f"{out} holds rollouts of its own, which this would replace; name it among the sources to "
-                          "extend it, or choose another --out")
-    if by_source and named:
-        raise DimwamError(f"--by-source renames every model after its source, {out} among them; choose another --out")
     labels = [source_label(src) for src in sources]
     if by_source and len(set(labels)) < len(labels):
         raise DimwamError(f"--by-source names models after their sources' names, and two are alike ({', '.join(labels)}); "
@@ -246,6 +241,13 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         what = f" of {', '.join(tasks)}" if tasks else ""
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
+    if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged
+        kept = [r for r in read_rollouts(target) if merged.get((r["model"], r["task"], r["seed"]), ({},))[0] != r]
+        if kept:
+            r = kept[0]
+            raise DimwamError(f"{out} holds {len(kept)} rollout(s) that this merge does not (e.g. {r['model']} on "
+                              f"{r['task']} seed {r['seed']}), which it would replace; name it among the sources to "
+                              "extend it, or choose another --out")
     with exclusive(out):
         tmp = target.with_name(ROLLOUTS + ".tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in records))

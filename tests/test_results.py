@@ -214,7 +214,7 @@ def test_merge_runs_builds_one_table_from_runs_of_different_tasks(tmp_path):
     # OUT may be a source: merging it with a new run extends it; an OUT with rollouts not named is refused
     d = _write(tmp_path / "d.jsonl", [_rec("dimwam", "press_button", 0, True)])
     before = (out / "rollouts.jsonl").read_text()
-    with pytest.raises(DimwamError, match="holds rollouts of its own"):
+    with pytest.raises(DimwamError, match="holds 8 rollout"):
         merge_runs([d], out)
     assert (out / "rollouts.jsonl").read_text() == before
     assert len(merge_runs([out, d], out)) == 9
@@ -251,8 +251,12 @@ def test_merge_runs_by_source_sets_trainings_of_one_model_side_by_side(tmp_path)
     header = (out / "results.md").read_text().splitlines()[2]
     assert "dimwam@seed0" in header and "lingbot-va@seed1" in header, header
     before = (out / "rollouts.jsonl").read_text()
-    with pytest.raises(DimwamError, match="choose another --out"):  # it would rename the renamed models again
+    with pytest.raises(DimwamError, match="holds 4 rollout.*choose another --out"):  # seed0's renamed again
         merge_runs([out, seed1], out, by_source=True)
+    assert (out / "rollouts.jsonl").read_text() == before
+    assert merge_runs([seed0.parent, seed1], out, by_source=True, tasks=["put_back_block"]) == recs  # a rerun
+    with pytest.raises(DimwamError, match="holds 4 rollout.*dimwam@seed1"):  # seed1's would be lost: refused
+        merge_runs([seed0.parent], out, by_source=True)
     assert (out / "rollouts.jsonl").read_text() == before
     with pytest.raises(DimwamError, match="two are alike"):
         merge_runs([seed0.parent, _write(tmp_path / "x" / "seed0" / "rollouts.jsonl", [])], tmp_path / "o", by_source=True)
