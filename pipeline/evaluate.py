@@ -199,6 +199,11 @@ def source_label(src: Path) -> str:
     return src.parent.name if src.name == ROLLOUTS else src.stem
 
 
+def _same_rollout(a: dict, b: dict) -> bool:
+    """Two records of one (model, task, seed) are the same rollout: same checkpoint and outcome."""
+    return all(a.get(k) == b.get(k) for k in ("checkpoint", "success", "stages_done"))
+
+
 def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: list[str] | None = None) -> list[dict]:
     """The rollouts of several replay runs (output dirs or their rollouts.jsonl) as one run in `out`:
     OUT/rollouts.jsonl, then the tables (`pipeline.results.write_results`). Runs of different tasks, seeds or
@@ -230,8 +235,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
             key = (rec["model"], rec["task"], rec["seed"])
             if key in merged:
                 old, where = merged[key]
-                same = all(old.get(k) == rec.get(k) for k in ("checkpoint", "success", "stages_done"))
-                if not same:
+                if not _same_rollout(old, rec):
                     raise DimwamError(f"{key[0]} on {key[1]} seed {key[2]} is in both {where} and {path} with another "
                                       "checkpoint or outcome; merge runs whose model names mean one checkpoint per task, "
                                       "or name models after their runs with --by-source")
@@ -242,7 +246,8 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
     if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged
-        kept = [r for r in read_rollouts(target) if merged.get((r["model"], r["task"], r["seed"]), ({},))[0] != r]
+        kept = [r for r in read_rollouts(target)
+                if not _same_rollout(merged.get((r["model"], r["task"], r["seed"]), ({},))[0], r)]
         if kept:
             r = kept[0]
             raise DimwamError(f"{out} holds {len(kept)} rollout(s) that this merge does not (e.g. {r['model']} on "
