@@ -246,8 +246,8 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
     if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged
-        kept = [r for r in read_rollouts(target)
-                if not _same_rollout(merged.get((r["model"], r["task"], r["seed"]), ({},))[0], r)]
+        kept = [r for r in read_rollouts(target) if (r["model"], r["task"], r["seed"]) not in merged
+                or not _same_rollout(merged[r["model"], r["task"], r["seed"]][0], r)]
         if kept:
             r = kept[0]
             raise DimwamError(f"{out} holds {len(kept)} rollout(s) that this merge does not (e.g. {r['model']} on "

@@ -28,8 +28,7 @@ def encode(
     with Progress(0, "fit encoder", "step") as fitting, Progress(total, "encode", "frame") as progress:
         def fit_progress(step: int, steps: int, mse: float) -> None:
             if fitting.bar is None:  # opened only when an encoder is fitted (not with --encoder or on a rerun)
-                fitting.total = steps
-                fitting.plan(steps)
+                fitting.plan(steps, total=steps)
             fitting.advance(to=step, postfix={"mse": f"{mse:.4f}"})
             if step == steps:
                 fitting.bar.close()

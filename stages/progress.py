@@ -10,8 +10,11 @@ class Progress:
         self.total, self.desc, self.unit = total, desc, unit
         self.bar: tqdm | None = None
 
-    def plan(self, todo: int) -> None:
-        """`todo` of the total are still to do (fewer than the total on --resume)."""
+    def plan(self, todo: int, total: int | None = None) -> None:
+        """`todo` of the total are still to do (fewer than the total on --resume); `total` when it is known
+        only now."""
+        if total is not None:
+            self.total = total
         self.bar = tqdm(total=self.total, initial=self.total - todo, desc=self.desc, unit=self.unit,
                         dynamic_ncols=True)
 
