@@ -1,8 +1,9 @@
-"""One writer per output directory: collection and evaluation hold an exclusive lock on OUT while they write.
+"""One writer per output directory: collection, training and evaluation hold an exclusive lock on OUT while they write.
 
 Two processes appending to one store or one rollouts.jsonl (say, a second `dimwam replay` started before the
 first was done) would delete each other's half-written bags and interleave records. The lock is an `flock` on
-OUT/.dimwam.lock, released by the kernel when the process dies, so a crash never leaves a stale lock behind.
+OUT/.dimwam.lock (a checkpoint's lies beside it), released by the kernel when the process dies, so a crash never
+leaves a stale lock behind.
 """
 from __future__ import annotations
 
@@ -16,11 +17,15 @@ LOCK_NAME = ".dimwam.lock"
 
 
 @contextmanager
-def exclusive(out: Path):
+def exclusive(out: Path, lock: Path | None = None):
+    """Hold the lock on writing to `out` (a one-line error if another process holds it). `lock`: the lock file,
+    default OUT/.dimwam.lock; a directory that is replaced as a whole by rename (a checkpoint) is locked through
+    a file beside it instead, which outlives the replacement."""
     out = Path(out)
+    lock = Path(lock) if lock is not None else out / LOCK_NAME
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        f = open(out / LOCK_NAME, "w")
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        f = open(lock, "w")
     except OSError as err:
         raise DimwamError(f"cannot write to {out} ({err.strerror}); choose a writable --out") from None
     try:

@@ -20,6 +20,7 @@ import json
 import math
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -31,6 +32,7 @@ from safetensors.torch import load_file, save_file
 from pipeline.artifacts import atomic_dir, config_from_dict, config_to_dict
 from pipeline.dataset import Episode, action_bounds
 from pipeline.errors import DimwamError
+from pipeline.lock import LOCK_NAME, exclusive
 
 CKPT_SCHEMA = 1
 
@@ -180,10 +182,25 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
           checkpoint_every: int = 200, on_step: Callable[[dict], None] | None = None,
           on_plan: Callable[[int], None] | None = None) -> dict:
     """Train (or resume) into `out`; returns the last metrics row. `on_plan(n)` runs once with the number of
-    steps still to make (fewer on --resume), `on_step(row)` after each."""
+    steps still to make (fewer on --resume), `on_step(row)` after each. Rank 0, the one writer of `out`, holds
+    a lock for the whole run, so that a second `dimwam train --resume` into the same OUT is refused rather than
+    interleaving its checkpoints with the first's; the lock file lies beside `out`, since every checkpoint
+    replaces the directory itself."""
+    dist = _dist()
+    with checkpoint_lock(out) if dist[0] == 0 else nullcontext():
+        return _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step, on_plan, dist)
+
+
+def checkpoint_lock(out: Path):
+    """The one-writer lock of checkpoint dir `out` (pipeline/lock.py), held through the file .NAME.dimwam.lock beside it."""
+    out = Path(out)
+    return exclusive(out, lock=out.with_name(f".{out.name}{LOCK_NAME}"))
+
+
+def _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step, on_plan, dist) -> dict:
     from dimwam.wam import WorldActionModel
 
-    rank, world, dev = _dist()
+    rank, world, dev = dist
     tc = preset.train
     total_steps = steps if steps is not None else tc.steps
     torch.manual_seed(tc.seed)  # the same initial weights on every rank and in every rerun

@@ -148,6 +148,13 @@ def test_train_bad_inputs(encoded, tmp_path):
     before = (ck / "weights.safetensors").read_bytes()
     assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2), "--resume")
     assert (ck / "weights.safetensors").read_bytes() == before
+    # a checkpoint another `dimwam train` is writing (it holds the lock): refused, nothing written
+    from pipeline.training import checkpoint_lock
+
+    with checkpoint_lock(tmp_path / "busy"):
+        assert_user_error(run_cli("train", encoded, "--out", tmp_path / "busy", "--preset", "debug", "--steps", 1),
+                          "another dimwam process")
+    assert not (tmp_path / "busy").exists()
     # latents of another preset's shape
     assert_user_error(run_cli("train", encoded, "--out", tmp_path / "y", "--preset", "default"), "--preset default")
 
