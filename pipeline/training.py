@@ -183,16 +183,16 @@ def train(out: Path, preset, episodes: list[Episode], run: RunInfo, steps: int |
           on_plan: Callable[[int], None] | None = None) -> dict:
     """Train (or resume) into `out`; returns the last metrics row. `on_plan(n)` runs once with the number of
     steps still to make (fewer on --resume), `on_step(row)` after each. Rank 0, the one writer of `out`, holds
-    a lock for the whole run, so that a second `dimwam train --resume` into the same OUT is refused rather than
-    interleaving its checkpoints with the first's; the lock file lies beside `out`, since every checkpoint
-    replaces the directory itself."""
+    `checkpoint_lock(out)` for the whole run, so that a second `dimwam train --resume` into the same OUT is
+    refused rather than interleaving its checkpoints with the first's."""
     dist = _dist()
     with checkpoint_lock(out) if dist[0] == 0 else nullcontext():
         return _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step, on_plan, dist)
 
 
 def checkpoint_lock(out: Path):
-    """The one-writer lock of checkpoint dir `out` (pipeline/lock.py), held through the file .NAME.dimwam.lock beside it."""
+    """The one-writer lock of checkpoint dir `out` (pipeline/lock.py): the file .NAME.dimwam.lock beside it, since
+    every save replaces the dir itself (a lock file inside would go with the old dir)."""
     out = Path(out)
     return exclusive(out, lock=out.with_name(f".{out.name}{LOCK_NAME}"))
 

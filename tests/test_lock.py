@@ -1,4 +1,4 @@
-"""One writer per output directory (pipeline/lock.py): a second collect/replay into the same OUT is refused."""
+"""One writer per output directory (pipeline/lock.py): a second collect/replay/train into the same OUT is refused."""
 import pytest
 
 from pipeline.errors import DimwamError
@@ -20,7 +20,6 @@ def test_collect_into_a_locked_dir_is_a_one_line_error(tmp_path):
     with exclusive(out):  # a lock file alone does not make OUT "non-empty", but a live holder blocks writing
         proc = run_cli("collect", "--task", "press_button", "-n", 1, "--out", out, "--workers", 0)
     assert_user_error(proc, "another dimwam process")
-
 
 
 def test_a_checkpoint_lock_outlives_the_dir_replaced_at_each_save(tmp_path):
