@@ -46,7 +46,9 @@ for task in "${tasks[@]}"; do
   for m in $MODELS; do
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
     log=$LOGS/suite_train_${task}_$m.log  # appended to: a resumed training's log keeps the earlier runs
-    echo "== $(date -u +%FT%TZ) dimwam train $data --out $CKPT/$task/$m $(model_args "$m") --resume ${sets[*]}" >> "$log"
+    # on a line of its own, also after a killed training's last progress-bar line (which ends without a newline)
+    printf '\n== %s dimwam train %s --out %s %s --resume %s\n' "$(date -u +%FT%TZ)" "$data" "$CKPT/$task/$m" \
+      "$(model_args "$m")" "${sets[*]}" >> "$log"
     # shellcheck disable=SC2046
     OMP_NUM_THREADS=1 dimwam train "$data" --out "$CKPT/$task/$m" $(model_args "$m") --resume "${sets[@]}" \
       >> "$log" 2>&1 &

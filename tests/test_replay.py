@@ -526,11 +526,15 @@ def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     assert all(f" {m} " in table.splitlines()[2] for m in models), table
     logged = (tmp_path / "eval" / "rollouts.jsonl").read_text()
     assert sorted(json.loads(x)["model"] for x in logged.splitlines()) == sorted(models)
+    log = tmp_path / "logs" / f"suite_train_{TASK}_lingbot-va.log"
+    with log.open("a") as f:
+        f.write("train:  50%|#####     | 1/2 [00:01<00:01]")  # as a killed training leaves its last bar line
     again = _suite(run, tmp_path, MODELS=" ".join(models))
     assert again.returncode == 0, again.stderr[-3000:]
     assert (tmp_path / "eval" / "rollouts.jsonl").read_text() == logged
-    log = (tmp_path / "logs" / f"suite_train_{TASK}_lingbot-va.log").read_text()
+    log = log.read_text()
     assert log.count("== ") == 2 and "--memory none" in log  # a rerun appends to the logs, the first run's kept
+    assert [x[:3] for x in log.splitlines() if "== " in x] == ["== "] * 2  # each header on a line of its own
 
 
 def test_suite_script_refuses_an_unknown_model(run, tmp_path):
