@@ -4,7 +4,7 @@
 #   bash docs/suite.sh [TASK...]        # default: the five tasks, in the order below
 #
 # For each task: DiM-WAM 8x12 and the no-memory baseline (LingBot-VA) trained on the same dataset with the same
-# preset, side by side (one core each), then EPISODES closed-loop rollouts of each on the same held-out seeds into
+# preset (one core each, JOBS at once), then EPISODES closed-loop rollouts of each on the same held-out seeds into
 # one OUT, whose results.md is the suite table. Every stage resumes: rerun the same command after an interruption
 # and finished work is kept (trainings continue from their last checkpoint, replay skips the rollouts it has).
 # Settings through the environment (defaults in brackets):
@@ -17,7 +17,7 @@
 #   MODELS [lingbot-va dimwam]   the models, each a configuration of one implementation: lingbot-va (no
 #                   memory), dimwam (8x12 with progress head), 1x32, 4x8, 8x12-noprog; the paper's Table IV
 #                   ablation is MODELS="1x32 4x8 dimwam 8x12-noprog" (a dimwam already trained in CKPT is reused)
-#   JOBS [2]        trainings at once (one core each)
+#   JOBS [2]        trainings at once, across tasks (one core each)
 #   WORKERS [2]     rollout processes                LOGS [data/logs] (appended to)   PRESET [default]
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
@@ -39,12 +39,41 @@ model_args() {  # the `dimwam train` options that make each model
 }
 for m in $MODELS; do model_args "$m" > /dev/null; done
 mkdir -p "$LOGS"
+# One pool of JOBS trainings spans the tasks: the next training starts as soon as a core frees up, also when it is
+# the next task's (the trainings of a task take unequal times: waiting for both idled a core). A task's rollouts
+# start as soon as its own trainings are done, beside whatever still trains; replays run one at a time (flock),
+# since they write one OUT.
+declare -A task_of=() left=() ckpts=()
+running=() replays=() failed=()
+replay() {  # task: the rollouts of the task's models, in the background, one replay at a time
+  (
+    flock 9
+    echo "== $1: replay $(date -u +%FT%TZ)"
+    # shellcheck disable=SC2086
+    OMP_NUM_THREADS=1 dimwam replay ${ckpts[$1]} --task "$1" --episodes "$EPISODES" --workers "$WORKERS" \
+      --out "$OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_replay_$1.log"
+  ) 9> "$LOGS/.suite_replay.lock" &
+  replays+=($!)
+}
+reap() {  # wait for one training; the last of a task starts the task's replay
+  local pid rc=0 task p rest=()
+  wait -n -p pid "${running[@]}" || rc=$?
+  for p in "${running[@]}"; do [ "$p" = "$pid" ] || rest+=("$p"); done
+  running=("${rest[@]}"); task=${task_of[$pid]}
+  if [ "$rc" -ne 0 ]; then
+    echo "docs/suite.sh: a training of $task failed (exit $rc), see $LOGS/suite_train_${task}_*.log" >&2
+    failed+=("$task"); left[$task]=-1  # no replay for this task
+  elif [ "${left[$task]}" -gt 0 ]; then
+    left[$task]=$((left[$task] - 1))
+    [ "${left[$task]}" -gt 0 ] || replay "$task"
+  fi
+}
 for task in "${tasks[@]}"; do
   data=$DATA/$task; [ "$task" = put_back_block ] && data=$DATA/pbb
-  echo "== $task ($data) $(date -u +%FT%TZ)"
-  pids=(); ckpts=()
+  left[$task]=$(wc -w <<< "$MODELS"); ckpts[$task]=""
   for m in $MODELS; do
-    while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
+    while [ "${#running[@]}" -ge "$JOBS" ]; do reap; done
+    [ -n "${ckpts[$task]}" ] || echo "== $task ($data) $(date -u +%FT%TZ)"
     log=$LOGS/suite_train_${task}_$m.log  # appended to: a resumed training's log keeps the earlier runs
     # on a line of its own, also after a killed training's last progress-bar line (which ends without a newline)
     printf '\n== %s dimwam train %s --out %s %s --resume %s\n' "$(date -u +%FT%TZ)" "$data" "$CKPT/$task/$m" \
@@ -52,10 +81,11 @@ for task in "${tasks[@]}"; do
     # shellcheck disable=SC2046
     OMP_NUM_THREADS=1 dimwam train "$data" --out "$CKPT/$task/$m" $(model_args "$m") --resume "${sets[@]}" \
       >> "$log" 2>&1 &
-    pids+=($!); ckpts+=("$CKPT/$task/$m")
+    running+=($!); task_of[$!]=$task; ckpts[$task]+=" $CKPT/$task/$m"
   done
-  for p in "${pids[@]}"; do wait "$p"; done
-  OMP_NUM_THREADS=1 dimwam replay "${ckpts[@]}" --task "$task" \
-    --episodes "$EPISODES" --workers "$WORKERS" --out "$OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_replay_${task}.log"
 done
+while [ "${#running[@]}" -gt 0 ]; do reap; done
+rc=0; for p in "${replays[@]}"; do wait "$p" || rc=$?; done
+[ ${#failed[@]} -eq 0 ] || { echo "docs/suite.sh: no rollouts for ${failed[*]}: a training failed" >&2; exit 1; }
+[ "$rc" -eq 0 ] || { echo "docs/suite.sh: a replay failed (exit $rc), see $LOGS/suite_replay_*.log" >&2; exit "$rc"; }
 echo "== done $(date -u +%FT%TZ): $OUT/results.md"

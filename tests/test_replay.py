@@ -543,6 +543,48 @@ def test_suite_script_refuses_an_unknown_model(run, tmp_path):
     assert not (tmp_path / "ckpt").exists()  # nothing was started
 
 
+def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
+    """The pool of JOBS trainings spans the tasks: the next task's training starts when a core frees up, not when
+    the slower training of the task before ends; each task's replay starts once its own trainings are done, one
+    replay at a time. A failed training skips only its task's replay and fails the run. A stand-in `dimwam`
+    (train sleeps by model, replay sleeps) logs when each command starts and ends."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "dimwam").write_text(
+        '#!/bin/bash\nnow() { python3 -c "import time; print(time.monotonic())"; }\n'
+        'name=$1:$(basename "$(dirname "$4")")/$(basename "$4")\n'
+        'if [ "$1" = replay ]; then while [ "$1" != --task ]; do shift; done; name=replay:$2; fi\n'
+        'echo "$name start $(now)" >> "$EVENTS"\n'
+        'case $name in *lingbot-va) sleep 0.5 ;; train:*) sleep 2 ;; replay:*) sleep 1 ;; esac\n'
+        'echo "$name end $(now)" >> "$EVENTS"\n'
+        '[ -n "$FAIL" ] && [ "$name" = "train:$FAIL" ] && exit 5\nexit 0\n')
+    (bin_ / "dimwam").chmod(0o755)
+
+    def suite(*tasks, **env):
+        events = tmp_path / f"events{len(list(tmp_path.glob('events*')))}"
+        env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "LOGS": str(tmp_path / "logs"),
+               "EVENTS": str(events), "DATA": str(tmp_path / "data"), "CKPT": str(tmp_path / "ckpt"), **env}
+        proc = subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), *tasks], capture_output=True, text=True,
+                              timeout=120, env=env)
+        times = {}
+        for line in events.read_text().splitlines():
+            name, what, t = line.split()
+            times[name, what] = float(t)
+        return proc, times
+
+    proc, t = suite("put_back_block", "swap_blocks")
+    assert proc.returncode == 0, proc.stderr
+    a, b = "put_back_block", "swap_blocks"
+    assert t["train:" + b + "/lingbot-va", "start"] < t["train:" + a + "/dimwam", "end"]  # no barrier between tasks
+    assert t["replay:" + a, "start"] >= t["train:" + a + "/dimwam", "end"]  # a task's rollouts after its trainings
+    assert t["replay:" + a, "start"] < t["train:" + b + "/dimwam", "end"]  # ... beside the next task's training
+    first, second = sorted((t["replay:" + x, "start"], t["replay:" + x, "end"]) for x in (a, b))
+    assert first[1] <= second[0]  # one replay at a time
+    proc, t = suite(a, b, FAIL=f"{a}/dimwam")
+    assert proc.returncode == 1 and f"a training of {a} failed (exit 5)" in proc.stderr
+    assert ("replay:" + b, "end") in t and ("replay:" + a, "start") not in t
+
+
 def test_decision_choice_bench_on_held_out_demonstrations(run, cli, tmp_path):
     """bench/decision_choice.py on the module's checkpoints: a held-out demonstration (seed 1) is scored against
     the training one (seed 0); with one reference value every row is right exactly when the values agree. A
