@@ -28,6 +28,7 @@ import json
 from dataclasses import dataclass, field, replace
 
 from dimwam.backbone import BackboneConfig
+from dimwam.bc import BCConfig
 from dimwam.encoder import EncoderConfig
 from dimwam.flow import FlowConfig
 from dimwam.memory import MemoryConfig
@@ -99,8 +100,13 @@ class ModelConfig:
     memory: MemoryConfig | None = field(default_factory=lambda: MemoryConfig(dim=128, proj_dim=32))  # 8 x 12 DHEM
     progress_head: bool = True  # the auxiliary progress objective (Sec. III-E); needs memory
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    # the behaviour-cloning reference (dimwam/bc.py) instead of the world action model; it reads the backbone's
+    # shape fields (cameras, latents, action dim, J) and none of the others; None = the world action model
+    bc: BCConfig | None = None
 
     def __post_init__(self):
+        if self.bc is not None and (self.memory is not None or self.progress_head):
+            raise ValueError("the BC reference has no memory and no progress head: set memory=None, progress_head=False")
         if self.memory is not None and self.memory.dim != self.backbone.d_model:
             raise ValueError(f"memory.dim ({self.memory.dim}) must equal backbone.d_model ({self.backbone.d_model}): "
                              "memory tokens are read into the backbone's attention")
@@ -223,6 +229,30 @@ def with_memory(preset: Preset, shape: str, progress_head: bool = True) -> Prese
     base = m.memory or MemoryConfig(dim=m.backbone.d_model, proj_dim=max(8, m.backbone.d_model // 4))
     memory = replace(base, banks=banks_slots[0], slots=banks_slots[1])
     return replace(preset, model=replace(m, memory=memory, progress_head=progress_head))
+
+
+# `dimwam train --model`: the world action model, or the behaviour-cloning reference (issue 22)
+MODELS = ("wam", "bc")
+# how the BC reference trains, per preset: its own optimiser settings, not the world action model's (a regression
+# MLP takes a higher rate and larger batches); default: 240 decisions per step, measured ~N steps/s on one core
+BC_TRAIN = {
+    "debug": {"lr": 1e-3},
+    "default": {"lr": 1e-3, "batch_size": 8, "steps": 3000, "warmup": 100, "lr_schedule": "cosine", "weight_decay": 1e-4},
+    "paper": {"lr": 1e-3, "batch_size": 8, "grad_accum": 1, "steps": 3000, "warmup": 100, "lr_schedule": "cosine",
+              "weight_decay": 1e-4},
+}
+
+
+def with_model(preset: Preset, model: str) -> Preset:
+    """The preset for `model` ("wam": unchanged; "bc": the BC reference over the same window, no memory)."""
+    _lookup({m: m for m in MODELS}, model, "model")
+    if model == "wam":
+        return preset
+    m = preset.model
+    window = m.backbone.window
+    bc = BCConfig(window=window, frame_every=min(3, window))
+    train = replace(preset.train, **BC_TRAIN.get(preset.name, BC_TRAIN["default"]))
+    return replace(preset, model=replace(m, memory=None, progress_head=False, bc=bc), train=train, variant="bc")
 
 
 def with_variant(preset: Preset, variant: str) -> Preset:

@@ -55,6 +55,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from dimwam.actions import ActionBounds
 from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, hide_history, memory_mask, partition
 from dimwam.config import ModelConfig
 from dimwam.flow import add_noise, euler_sample, sample_sigma
@@ -151,7 +152,7 @@ class _EventIds:
         return self._pool(old, new, merge, src)
 
 
-class WorldActionModel(nn.Module):
+class WorldActionModel(ActionBounds):
     """Backbone + optional DHEM; `loss` for training, `stream` for closed-loop prediction."""
 
     def __init__(self, cfg: ModelConfig):
@@ -163,27 +164,7 @@ class WorldActionModel(nn.Module):
         if self.dhem is not None:  # where-in-the-image of each event feature token (see the module docstring)
             self.event_pos = nn.Parameter(torch.randn(b.tokens_per_frame, b.d_model) * 0.02)
         self.dedupe_memory = True  # training: key/value projections once per distinct event (exact; see MemoryRead)
-        self.register_buffer("action_low", -torch.ones(b.action_dim))
-        self.register_buffer("action_high", torch.ones(b.action_dim))
-
-    # --- actions
-
-    @torch.no_grad()
-    def set_action_stats(self, low, high):
-        """Per-dimension bounds (A,) mapped to -1 and +1, e.g. the 1% and 99% quantiles of the training actions."""
-        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
-        if low.shape != self.action_low.shape or high.shape != self.action_high.shape:
-            raise ValueError(f"action bounds must be ({self.cfg.backbone.action_dim},), got {tuple(low.shape)}, {tuple(high.shape)}")
-        # a constant dimension (e.g. a gripper never used) would divide by zero: give it a unit range
-        same = (high - low).abs() < 1e-6
-        self.action_low.copy_(torch.where(same, low - 1, low))
-        self.action_high.copy_(torch.where(same, high + 1, high))
-
-    def normalize_actions(self, a):
-        return 2 * (a - self.action_low) / (self.action_high - self.action_low) - 1
-
-    def denormalize_actions(self, a):
-        return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+        self._init_action_bounds(b.action_dim)  # raw actions <-> [-1, 1] (dimwam/actions.py)
 
     # --- memory
 

@@ -136,7 +136,7 @@ def replay_one(job: ReplayJob, cache: dict):
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
                 compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
-                decisions=len(driver.compute_s), actions_per_decision=driver.J, **job.sampling())
+                decisions=driver.decisions, actions_per_decision=driver.per_decision, **job.sampling())
     return info
 
 

@@ -3,12 +3,14 @@
 Every J control steps (J = the model's actions per segment: frame_stride × the task's input-frame stride) the
 driver encodes the newest real camera frames, writes them to the model's KV cache and memory together with the J
 actions executed since the previous observation (`StreamingPolicy.observe`), then denoises the imagined next
-frame and the next J actions (`predict`) and executes those actions one per step. Memory is written only from
+frame and the next J actions (`predict`) and executes those actions one per step. A policy whose `predict`
+returns more than J actions (the BC reference, dimwam/bc.py: a receding horizon of `execute` actions) still
+observes every segment's frame, and predicts again when its actions are used up. Memory is written only from
 real observations; the imagined frame is only ever a cache entry for the current decision (dimwam/wam.py).
 
 What the model thought goes into the rollout's bag beside the demonstration topics:
   /prediction/<camera>/image/compressed  the imagined next frame, decoded by the encoder
-  /prediction/action                     the predicted action chunk (J, 8)
+  /prediction/action                     the predicted action chunk (J, 8; the BC reference's whole chunk)
   /memory/bank_<k>/time|mass|valid       per-bank slot timestamps, masses, validity (N,)
   /memory/tokens                         event tokens (K, N, D), every TOKENS_EVERY decisions and at the end
   /progress                              the progress head's distribution over B bins
@@ -33,7 +35,8 @@ class PolicyDriver:
         self.noise_scale = noise_scale
         self.J = model.cfg.backbone.actions_per_segment
         self.seed, self.log_predictions = seed, log_predictions
-        self.compute_s: list[float] = []  # policy time per decision (bench/replay.py)
+        self.compute_s: list[float] = []  # policy time per segment, = per decision for the WAM (bench/replay.py)
+        self.per_decision = self.J  # actions executed per decision (the BC reference: its `execute`)
 
     def start(self, env):
         self.env = env
@@ -50,21 +53,27 @@ class PolicyDriver:
     def act(self, t, proprio, frames, bag: BagWriter | None):
         import time
 
-        if t % self.J == 0:
+        if t % self.J == 0:  # a new segment: observe its frame; decide when the last chunk is used up
             t0 = time.perf_counter()
             obs = np.stack([frames[c] for c in self.cams])[None]  # (1, V, H, W, 3)
             z = self.encoder.encode(torch.from_numpy(obs))  # (1, V, C, h, w)
             done = torch.from_numpy(np.stack(self.executed)[None]).float() if self.executed else None
             self.stream.observe(z, done)
-            latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video,
-                                                           self.gen, self.noise_scale)
-            self.compute_s.append(time.perf_counter() - t0)
-            self.queue = list(actions[0].cpu().numpy().astype(np.float64))
             self.executed = []
-            self.last_extras = extras
-            if bag is not None and self.log_predictions:
-                self._log(bag, stamp_ns(t, self.env.config.control_freq), latents, actions[0], extras)
-            self.decisions += 1
+            if not self.queue:  # the world action model every segment (J actions); the BC reference every `execute`
+                latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video,
+                                                               self.gen, self.noise_scale)
+                self.queue = list(actions[0].cpu().numpy().astype(np.float64))
+                self.per_decision = len(self.queue)
+                if len(self.queue) % self.J:
+                    raise ValueError(f"the policy returned {len(self.queue)} actions, not a multiple of the {self.J} "
+                                     "per segment")
+                self.last_extras = extras
+                if bag is not None and self.log_predictions:
+                    self._log(bag, stamp_ns(t, self.env.config.control_freq), latents, extras.get("chunk", actions)[0],
+                              extras)
+                self.decisions += 1
+            self.compute_s.append(time.perf_counter() - t0)
         a = self.queue.pop(0)
         self.executed.append(a.astype(np.float32))
         return a

@@ -8,14 +8,19 @@ from pipeline.errors import DimwamError
 from pipeline.training import RunInfo
 
 
-def prepare(dirs: list[Path], preset_name: str, memory: str | None, progress_head: bool, overrides=()):
+def prepare(dirs: list[Path], preset_name: str, memory: str | None, progress_head: bool, overrides=(),
+            model: str = "wam"):
     """memory None keeps the preset's own memory; "none" is the LingBot-VA baseline (no memory, no progress);
-    overrides: `PATH=VALUE` strings applied last (`dimwam.config.override`)."""
+    model "bc": the behaviour-cloning reference (no memory: memory must be None and progress_head True, i.e. not
+    asked for); overrides: `PATH=VALUE` strings applied last (`dimwam.config.override`)."""
     from dataclasses import replace
 
-    from dimwam.config import get_preset, override, with_memory
+    from dimwam.config import get_preset, override, with_memory, with_model
 
     preset = get_preset(preset_name)
+    if model == "bc" and (memory is not None or not progress_head):
+        raise DimwamError("--model bc has no memory and no progress head; leave out --memory and --no-progress-head")
+    preset = with_model(preset, model)
     if memory is not None:
         preset = with_memory(preset, memory, progress_head and memory != "none")
     elif not progress_head and preset.model.memory is not None:

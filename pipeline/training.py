@@ -152,14 +152,25 @@ def read_checkpoint_config(path: Path) -> dict:
     return cfg
 
 
+def build_model(cfg):
+    """The policy a ModelConfig describes: the BC reference (dimwam/bc.py) when `cfg.bc` is set, else the world
+    action model. Both take the same training batches (`loss`) and run closed loop by `stream` (pipeline/policy.py)."""
+    if cfg.bc is not None:
+        from dimwam.bc import BCPolicy
+
+        return BCPolicy(cfg)
+    from dimwam.wam import WorldActionModel
+
+    return WorldActionModel(cfg)
+
+
 def load_model(path: Path, device: str = "cpu"):
     """(model, preset, run info, step) from a checkpoint directory."""
     from dimwam.config import Preset
-    from dimwam.wam import WorldActionModel
 
     cfg = read_checkpoint_config(path)
     preset = config_from_dict(Preset, cfg["preset"])
-    model = WorldActionModel(preset.model)
+    model = build_model(preset.model)
     model.load_state_dict(load_file(str(Path(path) / "weights.safetensors")))
     return model.to(device).eval(), preset, RunInfo(**cfg["run"]), int(cfg["step"])
 
@@ -198,13 +209,11 @@ def checkpoint_lock(out: Path):
 
 
 def _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step, on_plan, dist) -> dict:
-    from dimwam.wam import WorldActionModel
-
     rank, world, dev = dist
     tc = preset.train
     total_steps = steps if steps is not None else tc.steps
     torch.manual_seed(tc.seed)  # the same initial weights on every rank and in every rerun
-    model = WorldActionModel(preset.model)
+    model = build_model(preset.model)
     model.set_action_stats(*action_bounds(episodes))
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     start, metrics = 0, []

@@ -13,6 +13,9 @@ def train(
     dirs: List[Path] = typer.Argument(..., help="Encoded collection dirs (holding dataset.zarr with latents)."),
     out: Path = typer.Option(..., "--out", "-o", help="Checkpoint dir to write."),
     preset: str = typer.Option("default", "--preset", help="debug | default | paper."),
+    model: str = typer.Option("wam", "--model", help="wam (the world action model: DiM-WAM, its baseline and "
+                              "ablations) | bc (the behaviour-cloning reference: no memory, the same 30-frame window, "
+                              "a regressed action chunk; its own optimiser settings, dimwam/config.py BC_TRAIN)."),
     memory: Optional[str] = typer.Option(None, "--memory", help="none (the LingBot-VA baseline) | 1x32 | 4x8 | 8x12; "
                                          "default: the preset's own (8x12 for default and paper)."),
     no_progress_head: bool = typer.Option(False, "--no-progress-head", help="Ablation: drop the progress objective."),
@@ -31,11 +34,11 @@ def train(
     """
     from pipeline.train_run import prepare
 
-    p, episodes, run = prepare(dirs, preset, memory, not no_progress_head, set_)
+    p, episodes, run = prepare(dirs, preset, memory, not no_progress_head, set_, model)
     from pipeline.training import train as run_training
 
     total = steps if steps is not None else p.train.steps
-    with Progress(total, f"train {memory or 'preset memory'}", "step") as progress:
+    with Progress(total, f"train {'bc' if model == 'bc' else memory or 'preset memory'}", "step") as progress:
         def tick(row):
             progress.advance(postfix={"loss": f"{row['loss_total']:.3f}", "seg_s": f"{row['segments_per_s']:.0f}"},
                              to=row["step"])
