@@ -26,7 +26,7 @@ def main():
         for e in eps:
             for k, _, a in decisions(model, e, args.segments, **predict_args(args)):
                 true = e.actions[k * J:(k + 1) * J].numpy()
-                errs.append(np.abs(a[0].numpy() - true)[:, :7].max())
+                errs.append(np.abs(a[0, :J].numpy() - true)[:, :7].max())  # the first J (BC: of its chunk)
                 hold.append(np.abs(true - e.actions[max(0, k * J - 1)].numpy())[:, :7].max())
         print(f"{ck} (step {step}): chunk max joint error {np.mean(errs):.3f} rad (median {np.median(errs):.3f}); "
               f"hold-last-action {np.mean(hold):.3f} rad")

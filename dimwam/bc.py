@@ -9,7 +9,9 @@ same local context the world action model gets, and nothing privileged:
   action (the arm's commanded joint positions and gripper; none before the first chunk, flagged);
 - a small conv head shared by every frame and camera, the cameras' features side by side, the window's frames
   flattened into an MLP (a "small temporal encoder" over the window);
-- output: a chunk of `chunk` absolute joint targets + gripper, regressed with MSE on the normalised actions;
+- output: a chunk of `chunk` absolute joint targets + gripper, regressed with MSE on the normalised actions
+  (`objective="mse"`), or denoised by flow matching as the world action model's actions are (`objective="flow"`:
+  the same noise schedule, velocity target and Euler sampler, dimwam/flow.py; a rung of the ladder);
   `execute` of them are run before the next decision (receding horizon, as Diffusion Policy and ACT).
 
 Measured before it came into the project (issue 22's table, one CPU thread, 50 put_back_block demonstrations):
@@ -27,9 +29,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dimwam.actions import ActionBounds
+from dimwam.flow import add_noise, euler_sample, sample_sigma, velocity_target
 
 # the batch keys are the world action model's (dimwam/wam.py), so one training loop serves both
 LATENTS, ACTIONS, ACTION_MASK, NUM_FRAMES, START = "latents", "actions", "action_mask", "num_frames", "start"
+
+
+OBJECTIVES = ("mse", "flow")
 
 
 @dataclass(frozen=True)
@@ -43,8 +49,14 @@ class BCConfig:
     width: int = 64  # conv channels of the per-frame head
     frame_dim: int = 64  # features per camera and frame
     hidden: int = 512  # MLP width over the window
+    objective: str = "mse"  # "mse": a regressed chunk; "flow": flow matching on the chunk, as the WAM's actions
+    sigma_dim: int = 32  # sinusoidal features of the noise level fed to the MLP (objective "flow")
 
     def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"BCConfig.objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.sigma_dim % 2:
+            raise ValueError(f"BCConfig.sigma_dim must be even, got {self.sigma_dim}")
         for name in ("window", "frame_every", "chunk", "execute", "width", "frame_dim", "hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BCConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -90,6 +102,9 @@ class BCPolicy(ActionBounds):
         self._init_action_bounds(b.action_dim)
         self.head = FrameHead(b.latent_channels, b.latent_size, c.width, c.frame_dim)
         n_in = c.frames * b.cameras * c.frame_dim + b.action_dim + 1  # window features, latest action, its flag
+        self.flow = c.objective == "flow"
+        if self.flow:  # and the noisy chunk with its noise level
+            n_in += c.chunk * b.action_dim + c.sigma_dim
         self.mlp = nn.Sequential(nn.LayerNorm(n_in), nn.Linear(n_in, c.hidden), nn.GELU(),
                                  nn.Linear(c.hidden, c.hidden), nn.GELU(), nn.Linear(c.hidden, c.chunk * b.action_dim))
 
@@ -98,14 +113,31 @@ class BCPolicy(ActionBounds):
         lead = frames.shape[:-4]
         return self.head(frames.flatten(0, -4)).reshape(*lead, -1)  # (..., V frame_dim)
 
-    def act(self, feat, last_action, has_last):
+    def act(self, feat, last_action, has_last, noisy=None, sigma=None):
         """feat (N, n, V frame_dim) `frame_features` of the context frames, oldest first; last_action (N, A)
-        normalised; has_last (N,) bool (False before the first executed chunk) -> normalised chunk (N, L, A)."""
+        normalised; has_last (N,) bool (False before the first executed chunk) -> normalised chunk (N, L, A);
+        with objective "flow", the velocity of the noisy chunk `noisy` (N, L, A) at noise levels sigma (N,)."""
         N = feat.shape[0]
         feat = feat.reshape(N, -1)  # (N, n V frame_dim)
         last = last_action * has_last[:, None]
-        x = torch.cat([feat, last, has_last[:, None].float()], dim=1)
-        return self.mlp(x).reshape(N, self.cfg.bc.chunk, -1)  # (N, L, A)
+        parts = [feat, last, has_last[:, None].float()]
+        if self.flow:
+            half = self.cfg.bc.sigma_dim // 2
+            freq = torch.exp(-torch.arange(half, device=feat.device) * (9.2103 / half))  # 1 .. 1e-4, Wan's timestep
+            arg = 1000 * sigma[:, None] * freq  # the adaLN convention of the backbone: t = 1000 s
+            parts += [noisy.flatten(1), torch.cos(arg), torch.sin(arg)]
+        return self.mlp(torch.cat(parts, dim=1)).reshape(N, self.cfg.bc.chunk, -1)  # (N, L, A)
+
+    def sample(self, feat, last_action, has_last, generator=None, steps=None, noise_scale: float = 1.0):
+        """The normalised chunk (N, L, A) at a decision: the regression, or (flow) Euler-integrated from noise
+        drawn from `generator` times `noise_scale`, in `steps` steps (default cfg.flow.steps_action)."""
+        if not self.flow:
+            return self.act(feat, last_action, has_last)
+        fl = self.cfg.flow
+        noise = noise_scale * torch.randn((feat.shape[0], self.cfg.bc.chunk, self.action_low.shape[0]),
+                                          generator=generator).to(feat.device)
+        return euler_sample(lambda x, s: self.act(feat, last_action, has_last, x, s), noise,
+                            fl.steps_action if steps is None else steps, fl.shift_action)
 
     def context_index(self, k):
         """Decision frames k (...) long -> the context frames (..., n) long, oldest first, clamped at frame 0."""
@@ -119,7 +151,7 @@ class BCPolicy(ActionBounds):
         batch: as `WorldActionModel.loss` (rows are episode prefixes from frame 0; the window of
         objective.segments decisions starts at batch[START]); the decision at frame k predicts actions
         J k .. J k + L - 1 (those after the episode's last action carry no loss). generator is unused: the
-        objective has no noise."""
+        regression has no noise; flow matching draws its levels and noise from it."""
         lat, dev = batch[LATENTS], batch[LATENTS].device
         B, Fr = lat.shape[:2]
         J, L = self.cfg.backbone.actions_per_segment, self.cfg.bc.chunk
@@ -145,8 +177,15 @@ class BCPolicy(ActionBounds):
         target, tmask = a[rows, steps], m[rows, steps] & valid[..., None]  # (B, S, L, A), (B, S, L)
         prev = (J * k - 1).clamp(0, Ta - 1)
         has_last = k > 0
-        pred = self.act(feat.flatten(0, 1), a[rows[..., 0], prev].flatten(0, 1), has_last.flatten())
-        err = ((pred.reshape(target.shape) - target) ** 2).mean(-1)  # (B, S, L)
+        args = (feat.flatten(0, 1), a[rows[..., 0], prev].flatten(0, 1), has_last.flatten())
+        if self.flow:  # eq. of dimwam/flow.py: x_s = (1 - s) x + s e, target e - x, one level per decision
+            x = target.flatten(0, 1)  # (N, L, A)
+            sig = sample_sigma((x.shape[0],), self.cfg.flow.shift_action, generator=generator).to(dev)
+            e = torch.randn(x.shape, generator=generator).to(dev)
+            pred, target = self.act(*args, add_noise(x, e, sig), sig), velocity_target(x, e)
+        else:
+            pred = self.act(*args)
+        err = ((pred - target.reshape(pred.shape)) ** 2).mean(-1).reshape(tmask.shape)  # (B, S, L)
         l_action = (err * tmask).sum() / tmask.sum().clamp_min(1)
         return l_action, {"action": l_action.detach(), "total": l_action.detach()}
 
@@ -175,8 +214,9 @@ class BCStream:
 
     @torch.no_grad()
     def predict(self, steps_video=None, steps_action=None, skip_video=None, generator=None, noise_scale=1.0):
-        """The next `execute` raw actions -> (None, actions (B, execute, A), {"chunk": the whole raw chunk});
-        the sampling options of the world action model do not apply (the chunk is a regression)."""
+        """The next `execute` raw actions -> (None, actions (B, execute, A), {"chunk": the whole raw chunk}).
+        steps_action, generator and noise_scale as the world action model's, for objective "flow" (the regression
+        ignores them); there is no imagined frame (steps_video, skip_video do not apply)."""
         if not self.frames:
             raise ValueError("observe() the first frame before predict()")
         m = self.model
@@ -184,5 +224,6 @@ class BCStream:
         window = torch.stack(self.frames, 1)[:, m.context_index(k)]  # (B, n, V, C, h, w)
         has = torch.full((self.B,), self.last is not None)
         last = m.normalize_actions(self.last) if self.last is not None else torch.zeros(self.B, m.action_low.shape[0])
-        chunk = m.denormalize_actions(m.act(m.frame_features(window), last, has))  # (B, L, A)
+        chunk = m.denormalize_actions(m.sample(m.frame_features(window), last, has, generator, steps_action,
+                                               noise_scale))  # (B, L, A)
         return None, chunk[:, :m.cfg.bc.execute], {"chunk": chunk}

@@ -1,0 +1,71 @@
+"""The ladder table of issue 22 (docs/results.md "The ladder"), built from the outputs of docs/ladder.sh.
+
+    python bench/ladder.py DIR [--out DIR/ladder.md]
+
+DIR is the ladder's OUT (data/eval/ladder) or its published copy (docs/runs/ladder): `rollouts.jsonl` (the
+closed-loop rollouts, one model per rung), `chunk_error_<task>_<rung>.txt` (bench/offline_actions.py on held-out
+demonstrations) and `train_<task>_<rung>.json` (steps, summed step time and the command, from the checkpoint's
+metrics.jsonl). One row per rung in RUNGS order: what it changes from the rung before it, the memory-free stages
+completed closed loop (put_back_block's to_centre and press_button, swap_blocks' move_1), the teacher-forced
+chunk error as a ratio to holding still (< 1: better than standing still), training time and command.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+# rung -> what it changes from the rung before (the options are in docs/ladder.sh)
+RUNGS = {
+    "bc": "the reference: conv head over the 30-frame window (every 3rd frame) + latest action, MSE, 16-action chunks, 8 executed",
+    "bc-flow": "regression -> flow matching on the chunk (the WAM's schedule, velocity target, 10 Euler steps, fresh noise per decision)",
+    "bc-flow-j4": "16-action chunks, 8 executed -> 4-action chunks, all 4 executed (the WAM's J = 4: a decision every 0.2 s)",
+}
+# the stages a column counts: task -> [(label, stages done at least)]
+STAGES = {"put_back_block": [("to_centre", 1), ("press_button", 2)], "swap_blocks": [("move_1", 1)]}
+
+
+def chunk_ratio(path: Path) -> float | None:
+    if not path.exists():
+        return None
+    m = re.search(r"hold-last-action error = ([0-9.]+)", path.read_text())
+    return float(m.group(1)) if m else None
+
+
+def table(root: Path) -> str:
+    from pipeline.evaluate import read_rollouts
+
+    recs = read_rollouts(root / "rollouts.jsonl") if (root / "rollouts.jsonl").exists() else []
+    cols = [(t, label, k) for t, stages in STAGES.items() for label, k in stages]
+    head = ["rung", "change from the rung above"] + [f"{t} {label}" for t, label, _ in cols] + \
+        [f"chunk error / hold ({t})" for t in STAGES] + ["training (steps, min)", "command"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for rung, change in RUNGS.items():
+        cells = [rung, change]
+        for t, _, k in cols:
+            rs = [r for r in recs if r["model"] == rung and r["task"] == t]
+            cells.append(f"{sum(r['stages_done'] >= k for r in rs)}/{len(rs)}" if rs else "—")
+        for t in STAGES:
+            ratio = chunk_ratio(root / f"chunk_error_{t}_{rung}.txt")
+            cells.append(f"{ratio:.2f}" if ratio is not None else "—")
+        trains = [json.loads(p.read_text()) for t in STAGES if (p := root / f"train_{t}_{rung}.json").exists()]
+        cells.append(", ".join(f"{x['steps']}, {x['train_s'] / 60:.0f}" for x in trains) or "—")
+        cells.append(f"`{trains[0]['command']}`" if trains else "—")
+        if any(c != "—" for c in cells[2:]):
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dir", type=Path)
+    ap.add_argument("--out", type=Path, default=None, help="default: DIR/ladder.md")
+    args = ap.parse_args()
+    text = table(args.dir)
+    (args.out or args.dir / "ladder.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The ladder of issue 22 (docs/results.md "The ladder"): from a behaviour-cloning policy that learns the motor
+# skill to the world action model's recipe, one change per rung, each rung measured the same way.
+#
+#   bash docs/ladder.sh TASK [RUNG...]       # default rungs: all of RUNGS below, in order
+#
+# For each rung: train it on DATA/<dir of TASK> into CKPT/TASK/RUNG (one core), then EPISODES closed-loop rollouts
+# from the held-out seeds 1,000,000.. into OUT (one worker), then the teacher-forced chunk error on the held-out
+# demonstrations HELDOUT/<dir> (bench/offline_actions.py) into OUT/chunk_error_TASK_RUNG.txt. Every step resumes:
+# rerun after an interruption and finished work is kept. Run one task per core, e.g.
+#   bash docs/ladder.sh put_back_block & bash docs/ladder.sh swap_blocks &
+# The table: `python bench/ladder.py OUT` (rung, change, stage counts, chunk error, training time, command).
+# Settings (environment): EPISODES [20]  CKPT [data/ckpt/ladder]  OUT [data/eval/ladder]  DATA [data]
+#   HELDOUT [data/heldout]  LOGS [data/logs]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+EPISODES=${EPISODES:-20}; CKPT=${CKPT:-data/ckpt/ladder}; OUT=${OUT:-data/eval/ladder}; DATA=${DATA:-data}
+HELDOUT=${HELDOUT:-data/heldout}; LOGS=${LOGS:-data/logs}
+task=${1:?usage: docs/ladder.sh TASK [RUNG...]}; shift
+case $task in put_back_block) dir=pbb ;; *) dir=$task ;; esac
+# rung -> `dimwam train` options; each rung changes one thing of the one before it (bench/ladder.py has the words)
+declare -A RUNG=(
+  [bc]="--model bc"
+  [bc-flow]="--model bc --set model.bc.objective=flow"
+  [bc-flow-j4]="--model bc --set model.bc.objective=flow --set model.bc.chunk=4 --set model.bc.execute=4"
+)
+ORDER=(bc bc-flow bc-flow-j4)
+rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
+for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
+mkdir -p "$LOGS" "$OUT"
+for r in "${rungs[@]}"; do
+  ck=$CKPT/$task/$r
+  printf '\n== %s %s: train %s\n' "$task" "$r" "$(date -u +%FT%TZ)" >> "$LOGS/ladder_$task.log"
+  # shellcheck disable=SC2086
+  OMP_NUM_THREADS=1 dimwam train "$DATA/$dir" --out "$ck" --resume ${RUNG[$r]} >> "$LOGS/ladder_$task.log" 2>&1
+  python - "$ck" "$OUT/train_${task}_$r.json" "dimwam train $DATA/$dir --out $ck ${RUNG[$r]}" <<'PY'
+import json, sys
+rows = [json.loads(x) for x in open(f"{sys.argv[1]}/metrics.jsonl") if x.strip()]
+json.dump({"steps": rows[-1]["step"], "train_s": sum(r["time_s"] for r in rows), "command": sys.argv[3],
+           "loss_action_last100": sum(r["loss_action"] for r in rows[-100:]) / len(rows[-100:])}, open(sys.argv[2], "w"))
+PY
+  printf '\n== %s %s: replay %s\n' "$task" "$r" "$(date -u +%FT%TZ)" >> "$LOGS/ladder_$task.log"
+  (
+    flock 9  # one replay into OUT at a time (the other task's may be running)
+    OMP_NUM_THREADS=1 dimwam replay "$ck" --task "$task" --episodes "$EPISODES" --workers 1 --out "$OUT" \
+      >> "$LOGS/ladder_$task.log" 2>&1
+  ) 9> "$LOGS/.ladder_replay.lock"
+  if [ -d "$HELDOUT/$dir" ] && [ ! -s "$OUT/chunk_error_${task}_$r.txt" ]; then
+    OMP_NUM_THREADS=1 python bench/offline_actions.py "$HELDOUT/$dir" "$ck" --episodes 10 --segments 1000 \
+      > "$OUT/chunk_error_${task}_$r.txt.tmp" && mv "$OUT/chunk_error_${task}_$r.txt.tmp" "$OUT/chunk_error_${task}_$r.txt"
+  fi
+done
