@@ -47,6 +47,9 @@ class PresetError(_PresetError, ValueError):
 class ObjectiveConfig:
     """What `WorldActionModel.loss` computes (eq:complete_objective) and the training-time augmentations."""
 
+    # weight of L_video (eq:complete_objective: 1); 0 with skip_video_prob = 1 trains the actions alone, a rung of
+    # issue 22's ladder (docs/results.md), not in the paper
+    lambda_video: float = 1.0
     lambda_div: float = 1e-3  # weight of L_div (Sec. IV: lambda_div = 1e-3)
     lambda_prog: float = 1e-2  # weight of L_prog (Sec. IV: lambda_prog = 1e-2)
     noisy_history_p: float = 0.5  # probability a sample's clean video history is re-noised (LingBot-VA, DESIGN §5)
@@ -65,7 +68,7 @@ class ObjectiveConfig:
     history_actions: int = 1
 
     def __post_init__(self):
-        for name in ("lambda_div", "lambda_prog"):
+        for name in ("lambda_video", "lambda_div", "lambda_prog"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObjectiveConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("noisy_history_p", "skip_video_prob", "action_history_dropout"):

@@ -351,7 +351,7 @@ class WorldActionModel(ActionBounds):
         l_action = ((va - (ea - a)) ** 2).mean(-1) * a_valid  # (B, S, J) masked
         has = a_valid.any(-1)  # (B, S)
         l_action = ((l_action.sum(-1) / a_valid.sum(-1).clamp_min(1)) * has).sum() / has.sum().clamp_min(1)
-        total = l_video + l_action
+        total = obj.lambda_video * l_video + l_action  # eq:complete_objective (lambda_video = 1 there)
         terms = {"video": l_video, "action": l_action}
         if mem is not None:
             flat = seg_valid.flatten()  # (B S,) rows of mem.state

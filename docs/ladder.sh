@@ -23,8 +23,14 @@ declare -A RUNG=(
   [bc]="--model bc"
   [bc-flow]="--model bc --set model.bc.objective=flow"
   [bc-flow-j4]="--model bc --set model.bc.objective=flow --set model.bc.chunk=4 --set model.bc.execute=4"
+  # the world action model without memory (the LingBot-VA baseline's network), trained on the actions alone, with
+  # the BC reference's optimiser and sample budget and without the history augmentations
+  [wam-act]="--memory none --set model.objective.lambda_video=0 --set model.objective.skip_video_prob=1
+    --set model.objective.action_history_dropout=1 --set model.objective.noisy_history_p=0
+    --set model.objective.kv_dropout=0 --set train.lr=1e-3 --set train.batch_size=8 --set train.steps=3000
+    --set train.lr_schedule=cosine --set train.weight_decay=1e-4"
 )
-ORDER=(bc bc-flow bc-flow-j4)
+ORDER=(bc bc-flow bc-flow-j4 wam-act)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
 mkdir -p "$LOGS" "$OUT"

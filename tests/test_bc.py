@@ -97,6 +97,26 @@ def test_stream_predicts_what_training_sees_and_executes_its_horizon(one_thread)
         assert a.shape == (1, p.model.bc.execute, 8) and torch.equal(a, extras["chunk"][:, :p.model.bc.execute])
 
 
+def test_flow_objective_trains_on_the_velocity_and_samples_by_euler(one_thread):
+    """objective "flow": the loss is the velocity MSE of dimwam/flow.py at a drawn level; one Euler step from
+    noise e gives e - v(e, 1), and noise_scale 0 makes the chunk deterministic."""
+    m, p = _model(objective="flow")
+    batch = _batch(B=1)
+    batch["start"] = torch.tensor([5])
+    loss, _ = m.loss(batch, torch.Generator().manual_seed(0))
+    assert loss > 0 and torch.isfinite(loss)
+    loss.backward()
+    assert all(q.grad is not None for q in m.mlp.parameters())
+    feat = m.frame_features(batch["latents"][0, m.context_index(torch.tensor(7))])[None]
+    last, has = torch.zeros(1, 8), torch.tensor([True])
+    with torch.no_grad():
+        e = torch.randn(1, p.model.bc.chunk, 8, generator=torch.Generator().manual_seed(3))
+        one = m.sample(feat, last, has, torch.Generator().manual_seed(3), steps=1)
+        assert torch.allclose(one, e - m.act(feat, last, has, e, torch.ones(1)), atol=1e-6)
+        a, b = (m.sample(feat, last, has, torch.Generator().manual_seed(s), noise_scale=0.0) for s in (1, 2))
+        assert torch.equal(a, b)
+
+
 def test_execute_must_be_a_whole_number_of_segments():
     with pytest.raises(ValueError, match="multiple"):
         _model(chunk=8, execute=6)

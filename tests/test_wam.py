@@ -106,6 +106,21 @@ def test_baseline_without_memory_has_only_denoising_terms():
     assert set(noprog.loss(_batch())[1]) == {"video", "action", "div", "total"}
 
 
+def test_lambda_video_weighs_the_video_term_and_zero_trains_the_actions_alone():
+    """The ladder's action-only rung (issue 22): total = lambda_video L_video + L_action; at 0 no gradient reaches
+    the video head."""
+    base = get_preset("debug/lingbot-va").model
+    cfg = replace(base, objective=replace(base.objective, lambda_video=0.25))
+    total, terms = WorldActionModel(cfg).loss(_batch(), generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(total.detach(), 0.25 * terms["video"] + terms["action"])
+    m = WorldActionModel(replace(base, objective=replace(base.objective, lambda_video=0.0)))
+    total, terms = m.loss(_batch(), generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(total.detach(), terms["action"]) and terms["video"] > 0
+    total.backward()
+    assert m.get_parameter("backbone.video_out.weight").grad.abs().sum() == 0
+    assert m.get_parameter("backbone.action_out.weight").grad.abs().sum() > 0
+
+
 # -----------------------------------------------------------------------------
 # four-segment truncated backpropagation through memory
 
