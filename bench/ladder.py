@@ -22,7 +22,9 @@ RUNGS = {
     "bc-flow": "regression -> flow matching on the chunk (the WAM's schedule, velocity target, 10 Euler steps, fresh noise per decision)",
     "bc-flow-j4": "16-action chunks, 8 executed -> 4-action chunks, all 4 executed (the WAM's J = 4: a decision every 0.2 s)",
     "wam-act": "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every frame of the window, "
-               "absolute RoPE time; the actions' loss alone, no history augmentations; the BC's optimiser and budget",
+               "the actions' loss alone, no history augmentations; the BC's optimiser and budget",
+    "wam-ctx": "loss only on segments whose history is a whole 30-frame window, as at inference (windows of 60 "
+               "segments, 4 per step)",
 }
 # the stages a column counts: task -> [(label, stages done at least)]
 STAGES = {"put_back_block": [("to_centre", 1), ("press_button", 2)], "swap_blocks": [("move_1", 1)]}

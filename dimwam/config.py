@@ -66,6 +66,11 @@ class ObjectiveConfig:
     # commanded position only, as trained so far; actions_per_segment: the latest executed chunk, i.e. the motion
     # too, so that a policy can tell the start of a hold from its end); not in the paper
     history_actions: int = 1
+    # only segments that see a whole window of history carry loss (position >= window - 1 in the training window,
+    # or a window from the episode's first frame), as every decision after the first window does at inference; a
+    # window starting mid-episode otherwise trains its first segments on a truncated history (the first one
+    # blind). Use with segments > window (e.g. 2 x window) to keep samples per window; not in the paper
+    full_context: bool = False
 
     def __post_init__(self):
         for name in ("lambda_video", "lambda_div", "lambda_prog"):

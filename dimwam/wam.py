@@ -313,6 +313,9 @@ class WorldActionModel(ActionBounds):
         in_episode = idx < num_frames[:, None]
         idx = idx.clamp(max=Fr - 1)
         seg_valid = in_episode & (idx >= 1)  # segment 0 predicts nothing anyone uses
+        if obj.full_context:  # only segments whose history is the whole window, as at inference (issue 22's ladder)
+            pos = torch.arange(S, device=dev)[None]  # (1, S) position in the training window
+            seg_valid = seg_valid & ((pos >= bc.window - 1) | (start[:, None] == 0))
         rows = torch.arange(B, device=dev)[:, None]
         z = lat[rows, idx]  # (B, S, V, C, h, w)
         blocks, bvalid = action_blocks(self.normalize_actions(batch[ACTIONS].to(dev)), Fr, bc.actions_per_segment,

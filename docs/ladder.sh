@@ -29,8 +29,12 @@ declare -A RUNG=(
     --set model.objective.action_history_dropout=1 --set model.objective.noisy_history_p=0
     --set model.objective.kv_dropout=0 --set train.lr=1e-3 --set train.batch_size=8 --set train.steps=3000
     --set train.lr_schedule=cosine --set train.weight_decay=1e-4"
+  # wam-act, with loss only on segments whose history is a whole window (as at inference): windows of 60 segments,
+  # 4 per step (the same tokens per step as 8 of 30)
 )
-ORDER=(bc bc-flow bc-flow-j4 wam-act)
+RUNG[wam-ctx]="${RUNG[wam-act]/--set train.batch_size=8/--set train.batch_size=4} --set model.objective.full_context=true
+  --set model.objective.segments=60"
+ORDER=(bc bc-flow bc-flow-j4 wam-act wam-ctx)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
 mkdir -p "$LOGS" "$OUT"

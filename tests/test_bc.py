@@ -63,7 +63,7 @@ def test_loss_is_the_masked_chunk_mse_of_each_decision(one_thread):
     num, den = 0.0, 0
     with torch.no_grad():
         num, den = _per_decision(m, batch, a, mask, J, L, S)
-    assert float(loss) == pytest.approx(num / den, rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(num / den, rel=1e-5)
     assert set(terms) == {"action", "total"}
 
 

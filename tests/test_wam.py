@@ -121,6 +121,33 @@ def test_lambda_video_weighs_the_video_term_and_zero_trains_the_actions_alone():
     assert m.get_parameter("backbone.action_out.weight").grad.abs().sum() > 0
 
 
+def test_full_context_loss_drops_segments_whose_history_the_window_start_cut():
+    """objective.full_context: in a window starting mid-episode only segments at position >= W - 1 carry loss (their
+    actions may change freely elsewhere); a window from frame 0 keeps every segment."""
+    base = get_preset("debug/lingbot-va").model  # window W = 4
+    # the executed actions hidden but the latest (so that changing a segment's actions changes its target only)
+    cfg = replace(base, objective=replace(base.objective, full_context=True, segments=8, action_history_dropout=1.0))
+    m, W, J = _model(cfg), cfg.backbone.window, cfg.backbone.actions_per_segment
+    batch = _batch(B=1, F=14)
+
+    def loss(b, start):
+        return m.loss({**b, START: torch.tensor([start])}, generator=torch.Generator().manual_seed(0))[0]
+
+    changed = {**batch, ACTIONS: batch[ACTIONS].clone()}
+    start = 5  # segments 5..12; the first W - 1 = 3 (5, 6, 7) see a cut history: their actions lead from J(k-1)
+    changed[ACTIONS][0, J * (start - 1):J * (start + W - 2) - 1] += 5.0  # not segment 7's last: segment 8 sees it
+    assert torch.allclose(loss(batch, start), loss(changed, start))
+    plain = replace(cfg, objective=replace(cfg.objective, full_context=False))
+    m_plain = _model(plain)
+    assert not torch.allclose(*(m_plain.loss({**b, START: torch.tensor([start])},
+                                             generator=torch.Generator().manual_seed(0))[0] for b in (batch, changed)))
+    changed[ACTIONS][0, J * (start + W - 2):J * (start + W - 1)] += 5.0  # segment 8 sees a whole window
+    assert not torch.allclose(loss(batch, start), loss(changed, start))
+    first = {**batch, ACTIONS: batch[ACTIONS].clone()}
+    first[ACTIONS][0, 0:J] += 5.0  # segment 1 of a window from frame 0 carries loss
+    assert not torch.allclose(loss(batch, 0), loss(first, 0))
+
+
 # -----------------------------------------------------------------------------
 # four-segment truncated backpropagation through memory
 
