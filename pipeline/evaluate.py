@@ -70,11 +70,13 @@ class ReplayJob:
     encoder: str | None = None  # the encoder dir, when it moved since training (--encoder)
     noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
     action_history: bool = True  # the predictions see the executed actions (`evaluate` resolves None per checkpoint)
+    binary_gripper: bool = True  # the gripper command executed as its sign, -1 or +1 (--binary-gripper)
 
     def sampling(self) -> dict:
         """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree."""
         return {"steps_video": self.steps_video, "steps_action": self.steps_action, "skip_video": self.skip_video,
-                "noise_scale": self.noise_scale, "action_history": self.action_history}
+                "noise_scale": self.noise_scale, "action_history": self.action_history,
+                "binary_gripper": self.binary_gripper}
 
 
 def check_checkpoint(ckpt: Path, tasks: list[str], allow_other_task: bool, encoder: Path | None) -> dict:
@@ -131,7 +133,8 @@ def replay_one(job: ReplayJob, cache: dict):
     env = cache["envs"][job.task]
     torch_threads()
     driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
-                          job.skip_video, seed=job.seed, noise_scale=job.noise_scale, action_history=job.action_history)
+                          job.skip_video, seed=job.seed, noise_scale=job.noise_scale, action_history=job.action_history,
+                          binary_gripper=job.binary_gripper)
     rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
@@ -150,6 +153,7 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
              steps_video=None, steps_action=None, skip_video=None, write_bags=True,
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
              encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None,
+             binary_gripper: bool = True,
              on_plan: Callable[[int], None] | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
     `on_plan(n)` runs once with the number of rollouts still to run, `on_rollout(info)` after each.
@@ -166,7 +170,8 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
             sv, ah = model_defaults(ckpt, skip_video, action_history)
             for task in tasks:
                 job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, sv,
-                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale, ah)
+                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale, ah,
+                                binary_gripper)
                 check_same_run(done, job, out)
                 for seed in seeds:
                     if (name, task, seed) in have:
@@ -278,7 +283,8 @@ def model_defaults(ckpt: Path, skip_video: bool | None, action_history: bool | N
 def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:
     """Refuse to mix, under one model name and task in OUT, rollouts of another checkpoint or sampling setting
     (resuming would silently keep the old ones). Settings missing from older logs count as the defaults."""
-    defaults = ReplayJob("", "", "", 0, None, None, None, False).sampling()
+    # binary_gripper came later: rollouts logged before it executed the gripper command as predicted
+    defaults = {**ReplayJob("", "", "", 0, None, None, None, False).sampling(), "binary_gripper": False}
     for o in done:
         if o["model"] != job.model_name or o["task"] != job.task:
             continue

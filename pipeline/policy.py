@@ -28,8 +28,10 @@ TOKENS_EVERY = 8  # decisions between /memory/tokens messages: tokens are K·N·
 
 class PolicyDriver:
     def __init__(self, model, encoder, instruction: str, steps_video=None, steps_action=None, skip_video=None,
-                 seed: int = 0, log_predictions: bool = True, noise_scale: float = 1.0, action_history=None):
+                 seed: int = 0, log_predictions: bool = True, noise_scale: float = 1.0, action_history=None,
+                 binary_gripper: bool = False):
         self.model, self.encoder, self.instruction = model, encoder, instruction
+        self.binary_gripper = binary_gripper  # execute the gripper command as its sign (the demonstrations' +-1)
         self.action_history = action_history  # None: the model's default (WorldActionModel.stream)
         self.steps_video, self.steps_action, self.skip_video = steps_video, steps_action, skip_video
         self.noise_scale = noise_scale
@@ -75,6 +77,9 @@ class PolicyDriver:
                 self.decisions += 1
             self.compute_s.append(time.perf_counter() - t0)
         a = self.queue.pop(0)
+        if self.binary_gripper:  # a denoised or regressed command lands between the modes; the hand is open or closed
+            a = a.copy()
+            a[-1] = 1.0 if a[-1] > 0 else -1.0
         self.executed.append(a.astype(np.float32))
         return a
 

@@ -27,6 +27,10 @@ def replay(
     action_history: Optional[bool] = typer.Option(None, "--action-history/--no-action-history", help="Whether the "
                                                   "predictions see the executed actions (default: yes, unless the "
                                                   "model was trained with model.objective.action_history_dropout=1)."),
+    binary_gripper: bool = typer.Option(True, "--binary-gripper/--continuous-gripper", help="Execute the predicted "
+                                        "gripper command as its sign, -1 (open) or +1 (closed), the binary gripper "
+                                        "of the action space the demonstrations use; --continuous-gripper sends the "
+                                        "predicted value as it is (as rollouts did before this option)."),
     allow_other_task: bool = typer.Option(False, "--allow-other-task", help="Evaluate on tasks the checkpoint was not trained on."),
     encoder: Optional[Path] = typer.Option(None, "--encoder", help="Encoder dir, if it moved since training."),
     no_bags: bool = typer.Option(False, "--no-bags", help="Do not write rollout bags (faster)."),
@@ -68,7 +72,8 @@ def replay(
 
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
                             write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,
-                            noise_scale=noise_scale, action_history=action_history, on_plan=progress.plan)
+                            noise_scale=noise_scale, action_history=action_history, on_plan=progress.plan,
+                            binary_gripper=binary_gripper)
     # the tables cover every task these model names were evaluated on in OUT (one replay per task builds a
     # suite table, as the paper's Table II), on this run's seeds
     keep = [o for o in outcomes if o["model"] in names and o["seed"] in set(seeds)]

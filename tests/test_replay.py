@@ -23,6 +23,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -292,6 +293,30 @@ def test_replay_without_action_history_records_it(run, cli, tmp_path):
     assert proc.returncode == 0, proc.stderr
     (o,) = _rollouts(tmp_path / "o")
     assert o["action_history"] is False and o["n_steps"] == 8
+
+
+def test_gripper_is_executed_binary_by_default_and_continuous_on_request(run, cli, tmp_path):
+    """The demonstrations command the gripper as -1 or +1; by default a rollout executes the sign of the predicted
+    command (the /action topic shows what was executed), --continuous-gripper the value itself; each is recorded,
+    and a log from before the option (no key) counts as continuous."""
+    from pipeline.evaluate import ReplayJob, check_same_run
+
+    grips = {}
+    for flag in ("--binary-gripper", "--continuous-gripper"):
+        out = tmp_path / flag.strip("-")
+        proc = _replay(cli, run.base, out, "--max-steps", 8, flag)
+        assert proc.returncode == 0, proc.stderr
+        (o,) = _rollouts(out)
+        assert o["binary_gripper"] is (flag == "--binary-gripper")
+        grips[flag] = [a[-1] for a in _arrays(out / "bags" / BASE / f"{TASK}_{SEEDS[0]:07d}", "/action")]
+    assert set(grips["--binary-gripper"]) <= {-1.0, 1.0}
+    assert not set(grips["--continuous-gripper"]) <= {-1.0, 1.0}  # a 1-step debug model predicts in between
+    old = {k: v for k, v in _rollouts(tmp_path / "continuous-gripper")[0].items() if k != "binary_gripper"}
+    job = ReplayJob(old["checkpoint"], BASE, TASK, 0, None, None, None, old["skip_video"],
+                    action_history=old["action_history"], binary_gripper=False)
+    check_same_run([old], job, tmp_path)  # the same run: no error
+    with pytest.raises(DimwamError, match="binary_gripper"):
+        check_same_run([old], replace(job, binary_gripper=True), tmp_path)
 
 
 def test_one_out_builds_the_suite_table_and_refuses_mixed_runs(run, cli, user_error, tmp_path):
