@@ -5,7 +5,7 @@
 DIR is the ladder's OUT (data/eval/ladder) or its published copy (docs/runs/ladder): `rollouts.jsonl` (the
 closed-loop rollouts, one model per rung), `chunk_error_<task>_<rung>.txt` (bench/offline_actions.py on held-out
 demonstrations) and `train_<task>_<rung>.json` (steps, summed step time and the command, from the checkpoint's
-metrics.jsonl). One row per rung in RUNGS order: what it changes from the rung before it, the memory-free stages
+metrics.jsonl). One row per rung in RUNGS order: the rung it changes and what it changes, the memory-free stages
 completed closed loop (put_back_block's to_centre and press_button, swap_blocks' move_1), the teacher-forced
 chunk error as a ratio to holding still (< 1: better than standing still), training time and command.
 """
@@ -16,15 +16,28 @@ import json
 import re
 from pathlib import Path
 
-# rung -> what it changes from the rung before (the options are in docs/ladder.sh)
+# rung -> (the rung it changes, what it changes); the training options are in docs/ladder.sh. A rung whose
+# name ends in -n0 or -bin is its parent's checkpoint replayed another way (noise scale 0; the gripper command
+# executed as its sign, `dimwam replay`'s default since this ladder: the rungs before it ran --continuous-gripper)
 RUNGS = {
-    "bc": "the reference: conv head over the 30-frame window (every 3rd frame) + latest action, MSE, 16-action chunks, 8 executed",
-    "bc-flow": "regression -> flow matching on the chunk (the WAM's schedule, velocity target, 10 Euler steps, fresh noise per decision)",
-    "bc-flow-j4": "16-action chunks, 8 executed -> 4-action chunks, all 4 executed (the WAM's J = 4: a decision every 0.2 s)",
-    "wam-act": "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every frame of the window, "
-               "the actions' loss alone, no history augmentations; the BC's optimiser and budget",
-    "wam-ctx": "loss only on segments whose history is a whole 30-frame window, as at inference (windows of 60 "
-               "segments, 4 per step)",
+    "bc": ("", "the reference: conv head over the 30-frame window (every 3rd frame) + latest action, MSE, "
+               "16-action chunks, 8 executed"),
+    "bc-flow": ("bc", "regression -> flow matching on the chunk (the WAM's schedule, velocity target, 10 Euler "
+                      "steps, fresh noise per decision)"),
+    "bc-j4": ("bc", "16-action chunks, 8 executed -> 4-action chunks, all 4 executed (the WAM's J = 4: a decision "
+                    "every 0.2 s)"),
+    "bc-flow-j4": ("bc-flow", "16-action chunks, 8 executed -> 4, all executed (the WAM's J = 4)"),
+    "bc-flow-j4-n0": ("bc-flow-j4", "replayed with noise scale 0 (deterministic chunks)"),
+    "bc-flow-j4-bin": ("bc-flow-j4", "replayed with the gripper command executed as its sign"),
+    "bc-flow-bin": ("bc-flow", "replayed with the gripper command executed as its sign"),
+    "lingbot-va": ("", "the world action model without memory, the suite's recipe (action-history dropout 1, "
+                       "no imagined frame for the actions), gripper as predicted"),
+    "lingbot-va-bin": ("lingbot-va", "replayed with the gripper command executed as its sign"),
+    "wam-act": ("bc-flow-j4", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every "
+                              "frame of the window; the actions' loss alone, no history augmentations; the BC's "
+                              "optimiser and budget"),
+    "wam-ctx": ("wam-act", "loss only on segments whose history is a whole 30-frame window, as at inference "
+                           "(windows of 60 segments, 4 per step)"),
 }
 # the stages a column counts: task -> [(label, stages done at least)]
 STAGES = {"put_back_block": [("to_centre", 1), ("press_button", 2)], "swap_blocks": [("move_1", 1)]}
@@ -42,21 +55,22 @@ def table(root: Path) -> str:
 
     recs = read_rollouts(root / "rollouts.jsonl") if (root / "rollouts.jsonl").exists() else []
     cols = [(t, label, k) for t, stages in STAGES.items() for label, k in stages]
-    head = ["rung", "change from the rung above"] + [f"{t} {label}" for t, label, _ in cols] + \
-        [f"chunk error / hold ({t})" for t in STAGES] + ["training (steps, min)", "command"]
+    head = ["rung", "from", "change"] + [f"{t} {label}" for t, label, _ in cols] + \
+        [f"chunk error / hold ({t})" for t in STAGES] + ["training (step time)", "command"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for rung, change in RUNGS.items():
-        cells = [rung, change]
+    for rung, (parent, change) in RUNGS.items():
+        cells = [rung, parent or "—", change]
         for t, _, k in cols:
             rs = [r for r in recs if r["model"] == rung and r["task"] == t]
             cells.append(f"{sum(r['stages_done'] >= k for r in rs)}/{len(rs)}" if rs else "—")
         for t in STAGES:
             ratio = chunk_ratio(root / f"chunk_error_{t}_{rung}.txt")
             cells.append(f"{ratio:.2f}" if ratio is not None else "—")
-        trains = [json.loads(p.read_text()) for t in STAGES if (p := root / f"train_{t}_{rung}.json").exists()]
-        cells.append(", ".join(f"{x['steps']}, {x['train_s'] / 60:.0f}" for x in trains) or "—")
-        cells.append(f"`{trains[0]['command']}`" if trains else "—")
-        if any(c != "—" for c in cells[2:]):
+        base = re.sub(r"-(n0|bin)$", "", rung)  # a replay-only rung's training is its parent's
+        trains = [(t, json.loads(p.read_text())) for t in STAGES if (p := root / f"train_{t}_{base}.json").exists()]
+        cells.append("; ".join(f"{x['steps']} steps, {x['train_s'] / 60:.0f} min ({t})" for t, x in trains) or "—")
+        cells.append(f"`{trains[0][1]['command']}`" if trains else "—")
+        if any(c != "—" for c in cells[3:3 + len(cols) + len(STAGES)]):  # measured: rollouts or a chunk error
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

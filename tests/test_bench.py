@@ -118,3 +118,29 @@ def test_decision_choice_shift_measures_the_size_that_auc_ignores():
     assert decision_choice.shift(-exact, truth, c) == pytest.approx(-1.0)
     lo, hi = decision_choice.interval(decision_choice.shift, exact, truth, c, draws=100)
     assert lo == pytest.approx(1.0) and hi == pytest.approx(1.0)
+
+
+def test_ladder_table_counts_stages_per_rung_from_the_ladders_files(tmp_path):
+    """bench/ladder.py: stage counts from rollouts.jsonl, the chunk-error ratio and training time from the files
+    docs/ladder.sh writes; a replay-only rung (-n0) shows its parent's training; unmeasured rungs are left out."""
+    import json
+
+    import ladder  # bench/ladder.py
+
+    rec = dict(tmc="M(1)", success=False, n_stages=3, n_steps=700)
+    rows = [dict(rec, model="bc", task="put_back_block", seed=1_000_000 + i, stages_done=s) for i, s in enumerate([2, 2, 1])]
+    rows += [dict(rec, model="bc-flow-j4-n0", task="put_back_block", seed=1_000_000, stages_done=0),
+             dict(rec, model="bc", task="swap_blocks", seed=1_000_000, stages_done=1, n_stages=4)]
+    (tmp_path / "rollouts.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "chunk_error_put_back_block_bc.txt").write_text(
+        "ratio bc: model error / hold-last-action error = 0.20 (< 1: better than standing still)\n")
+    for rung, minutes in (("bc", 17), ("bc-flow-j4", 16)):
+        (tmp_path / f"train_put_back_block_{rung}.json").write_text(json.dumps(
+            {"steps": 3000, "train_s": minutes * 60, "command": f"dimwam train {rung}"}))
+    lines = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
+             for ln in ladder.table(tmp_path).splitlines()[2:]}
+    assert set(lines) == {"bc", "bc-flow-j4-n0"}
+    assert lines["bc"][2:7] == ["3/3", "2/3", "1/1", "0.20", "—"]
+    assert "17 min (put_back_block)" in lines["bc"][7] and lines["bc"][8] == "`dimwam train bc`"
+    assert lines["bc-flow-j4-n0"][0] == "bc-flow-j4" and lines["bc-flow-j4-n0"][2:4] == ["0/1", "0/1"]
+    assert "16 min" in lines["bc-flow-j4-n0"][7]
