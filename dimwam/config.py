@@ -71,6 +71,9 @@ class ObjectiveConfig:
     # window starting mid-episode otherwise trains its first segments on a truncated history (the first one
     # blind). Use with segments > window (e.g. 2 x window) to keep samples per window; not in the paper
     full_context: bool = False
+    # the action chunk regressed instead of denoised: trained at noise level 1 with zero noise (target -x, an MSE),
+    # predicted in one Euler step from zero noise (dimwam/wam.py); not in the paper, a rung of issue 22's ladder
+    action_regression: bool = False
 
     def __post_init__(self):
         for name in ("lambda_video", "lambda_div", "lambda_prog"):

@@ -44,6 +44,11 @@ Design choices (where the paper and DESIGN.md are silent):
   the frames (behaviour cloning's "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
 - Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
   e.g. 1%/99% quantiles as LingBot-VA); `loss` takes raw actions and `StreamingPolicy` returns raw actions.
+- Action regression (`objective.action_regression`, not in the paper; a rung of issue 22's ladder): the action
+  chunk is trained at noise level 1 with the noise at its mean, so the velocity target is -x and the loss an MSE
+  on the actions, and `predict` integrates one Euler step from zero noise, x = -v(0, 1): the same network and
+  interface, a regressed chunk instead of a denoised one (the behaviour-cloning reference learned the motor skill
+  regressed and lost it denoised, docs/results.md).
 - Loss reductions: video MSE averaged per frame, then over segments; action MSE averaged over the valid actions
   of each segment, then over segments (LingBot-VA's per-frame normalisation); both exclude segment 0.
 - Progress targets use i over the episode's T frames: y_i = min(floor(B i / (T - 1)), B - 1) (eq:progress_loss).
@@ -332,6 +337,8 @@ class WorldActionModel(ActionBounds):
         sv = sample_sigma((B, S), fl.shift_video, generator=generator).to(dev)  # one level per frame
         sa = sample_sigma((B, S), fl.shift_action, generator=generator).to(dev)  # one level per action chunk
         ev, ea = randn(z.shape), randn(a.shape)
+        if obj.action_regression:  # the chunk regressed: always the pure-noise level, the noise at its mean (0),
+            sa, ea = torch.ones_like(sa), torch.zeros_like(ea)  # so the target e - x is -x (an MSE on the actions)
         renoise = rand(B) < obj.noisy_history_p  # noisy-history augmentation, per sample
         cs = sample_sigma((B, S), fl.shift_video, high=fl.history_sigma_max, generator=generator).to(dev)
         cs = torch.where(renoise[:, None], cs, torch.zeros_like(cs))
@@ -513,6 +520,8 @@ class StreamingPolicy:
         noise_v = torch.randn((B, c.cameras, c.latent_channels, c.latent_size, c.latent_size), generator=generator)
         noise_a = torch.randn((B, c.actions_per_segment, c.action_dim), generator=generator)
         noise_v, noise_a = (noise_scale * noise_v).to(dev), (noise_scale * noise_a).to(dev)
+        if self.cfg.objective.action_regression:  # as trained: one step from the noise's mean, x = -v(0, 1)
+            steps_action, noise_a = 1, torch.zeros_like(noise_a)
         memory = self._memory(i)
         readout = memory[0] if memory is not None else None
         f = torch.full((B, 1), float(i), device=dev)

@@ -121,6 +121,30 @@ def test_lambda_video_weighs_the_video_term_and_zero_trains_the_actions_alone():
     assert m.get_parameter("backbone.action_out.weight").grad.abs().sum() > 0
 
 
+def test_action_regression_is_deterministic_in_training_and_at_inference():
+    """objective.action_regression: the action term no longer depends on the drawn noise (level 1, zero noise:
+    an MSE on -x), and `predict` returns the same chunk whatever the generator or noise scale."""
+    base = get_preset("debug/lingbot-va").model
+    obj = replace(base.objective, action_regression=True, noisy_history_p=0.0, kv_dropout=0.0)
+    m = _model(replace(base, objective=obj))
+    batch = _batch()
+    terms = [m.loss(batch, generator=torch.Generator().manual_seed(s))[1] for s in (0, 1)]
+    assert torch.allclose(terms[0]["action"], terms[1]["action"])
+    assert not torch.allclose(terms[0]["video"], terms[1]["video"])  # the video is still denoised
+    chunks = []
+    for seed, scale in ((0, 1.0), (1, 0.5)):
+        pol = m.stream(TEXT, batch=1)
+        pol.observe(_frame(1))
+        chunks.append(pol.predict(generator=torch.Generator().manual_seed(seed), noise_scale=scale, skip_video=True)[1])
+    assert torch.equal(chunks[0], chunks[1])
+    flow = _model(base)  # the flow model's chunks do depend on the noise
+    pols = [flow.stream(TEXT, batch=1) for _ in range(2)]
+    for pol in pols:
+        pol.observe(_frame(1))
+    a, b = (pol.predict(generator=torch.Generator().manual_seed(s), skip_video=True)[1] for pol, s in zip(pols, (0, 1)))
+    assert not torch.equal(a, b)
+
+
 def test_full_context_loss_drops_segments_whose_history_the_window_start_cut():
     """objective.full_context: in a window starting mid-episode only segments at position >= W - 1 carry loss (their
     actions may change freely elsewhere); a window from frame 0 keeps every segment."""
