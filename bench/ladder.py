@@ -16,9 +16,10 @@ import json
 import re
 from pathlib import Path
 
-# rung -> (the rung it changes, what it changes); the training options are in docs/ladder.sh. A rung whose
-# name ends in -n0 or -bin is its parent's checkpoint replayed another way (noise scale 0; the gripper command
-# executed as its sign, `dimwam replay`'s default since this ladder: the rungs before it ran --continuous-gripper)
+# rung -> (the rung it changes, what it changes); the training options are in docs/ladder.sh. A rung whose name
+# ends in -n0, -s1n0, -bin or -cont is its parent's checkpoint replayed another way (noise scale 0; one Euler step
+# from zero noise; the gripper command executed as its sign, `dimwam replay`'s default since this ladder, or as
+# predicted). The bc rungs without -bin ran before that default: their gripper command was executed as predicted.
 RUNGS = {
     "bc": ("", "the reference: conv head over the 30-frame window (every 3rd frame) + latest action, MSE, "
                "16-action chunks, 8 executed"),
@@ -29,10 +30,13 @@ RUNGS = {
     "bc-flow-j4": ("bc-flow", "16-action chunks, 8 executed -> 4, all executed (the WAM's J = 4)"),
     "bc-flow-j4-n0": ("bc-flow-j4", "replayed with noise scale 0 (deterministic chunks)"),
     "bc-flow-j4-bin": ("bc-flow-j4", "replayed with the gripper command executed as its sign"),
-    "bc-flow-bin": ("bc-flow", "replayed with the gripper command executed as its sign"),
-    "lingbot-va": ("", "the world action model without memory, the suite's recipe (action-history dropout 1, "
-                       "no imagined frame for the actions), gripper as predicted"),
-    "lingbot-va-bin": ("lingbot-va", "replayed with the gripper command executed as its sign"),
+    "bc-flow-s1n0": ("bc-flow", "replayed in one Euler step from zero noise (the flow model's estimate of the mean "
+                                "chunk, what a regression predicts)"),
+    "lingbot-va-2400": ("", "the world action model without memory (the LingBot-VA baseline), the suite's recipe "
+                            "(action-history dropout 1, no imagined frame for the actions), at step 2,400 of 6,000"),
+    "lingbot-va-2400-cont": ("lingbot-va-2400", "replayed with the gripper command as predicted (--continuous-gripper)"),
+    "lingbot-va-reg-2400": ("lingbot-va-2400", "flow matching -> regression of the action chunk "
+                                               "(objective.action_regression), at step 2,400"),
     "wam-act": ("bc-flow-j4", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every "
                               "frame of the window; the actions' loss alone, no history augmentations; the BC's "
                               "optimiser and budget"),
@@ -66,7 +70,7 @@ def table(root: Path) -> str:
         for t in STAGES:
             ratio = chunk_ratio(root / f"chunk_error_{t}_{rung}.txt")
             cells.append(f"{ratio:.2f}" if ratio is not None else "—")
-        base = re.sub(r"-(n0|bin)$", "", rung)  # a replay-only rung's training is its parent's
+        base = re.sub(r"-(n0|bin|cont|s1n0)$", "", rung)  # a replay-only rung's training is its parent's
         trains = [(t, json.loads(p.read_text())) for t in STAGES if (p := root / f"train_{t}_{base}.json").exists()]
         cells.append("; ".join(f"{x['steps']} steps, {x['train_s'] / 60:.0f} min ({t})" for t, x in trains) or "—")
         cells.append(f"`{trains[0][1]['command']}`" if trains else "—")
