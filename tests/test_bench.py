@@ -144,3 +144,15 @@ def test_ladder_table_counts_stages_per_rung_from_the_ladders_files(tmp_path):
     assert "17 min (put_back_block)" in lines["bc"][7] and lines["bc"][8] == "`dimwam train bc`"
     assert lines["bc-flow-j4-n0"][0] == "bc-flow-j4" and lines["bc-flow-j4-n0"][2:4] == ["0/1", "0/1"]
     assert "16 min" in lines["bc-flow-j4-n0"][7]
+
+
+def test_ladder_script_refuses_an_unknown_rung_before_running_anything(tmp_path):
+    import subprocess
+
+    proc = subprocess.run(["bash", str(ROOT / "docs" / "ladder.sh"), "put_back_block", "bc", "wam-typo"],
+                          capture_output=True, text=True, env={"PATH": "/usr/bin:/bin", "LOGS": str(tmp_path / "logs"),
+                                                               "OUT": str(tmp_path / "out")})
+    assert proc.returncode == 2 and "unknown rung 'wam-typo'" in proc.stderr
+    assert not (tmp_path / "logs").exists() and not (tmp_path / "out").exists()  # nothing trained or written
+    proc = subprocess.run(["bash", str(ROOT / "docs" / "ladder.sh")], capture_output=True, text=True)
+    assert proc.returncode != 0 and "usage: docs/ladder.sh TASK" in proc.stderr
