@@ -65,7 +65,10 @@ class PolicyDriver:
             if not self.queue:  # the world action model every segment (J actions); the BC reference every `execute`
                 latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video,
                                                                self.gen, self.noise_scale)
-                self.queue = list(actions[0].cpu().numpy().astype(np.float64))
+                chunk = actions[0].cpu().numpy().astype(np.float64)
+                if self.binary_gripper:  # a denoised or regressed command lands between the modes; the hand is open or closed
+                    chunk[:, -1] = np.where(chunk[:, -1] > 0, 1.0, -1.0)
+                self.queue = list(chunk)
                 self.per_decision = len(self.queue)
                 if len(self.queue) % self.J:
                     raise ValueError(f"the policy returned {len(self.queue)} actions, not a multiple of the {self.J} "
@@ -77,9 +80,6 @@ class PolicyDriver:
                 self.decisions += 1
             self.compute_s.append(time.perf_counter() - t0)
         a = self.queue.pop(0)
-        if self.binary_gripper:  # a denoised or regressed command lands between the modes; the hand is open or closed
-            a = a.copy()
-            a[-1] = 1.0 if a[-1] > 0 else -1.0
         self.executed.append(a.astype(np.float32))
         return a
 
