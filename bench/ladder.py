@@ -28,6 +28,9 @@ RUNGS = {
     "bc-j4": ("bc", "16-action chunks, 8 executed -> 4-action chunks, all 4 executed (the WAM's J = 4: a decision "
                     "every 0.2 s)"),
     "bc-flow-j4": ("bc-flow", "16-action chunks, 8 executed -> 4, all executed (the WAM's J = 4)"),
+    "bc-flow-x0": ("bc-flow", "the flow network predicts the clean chunk instead of the velocity (flow."
+                              "action_prediction sample: an MSE on the chunk at a drawn noise level; the same "
+                              "sampler, v = (x_s - x^) / s)"),
     "bc-flow-j4-n0": ("bc-flow-j4", "replayed with noise scale 0 (deterministic chunks)"),
     "bc-flow-j4-bin": ("bc-flow-j4", "replayed with the gripper command executed as its sign"),
     "bc-flow-s1n0": ("bc-flow", "replayed in one Euler step from zero noise (the flow model's estimate of the mean "
@@ -40,6 +43,9 @@ RUNGS = {
     "wam-act": ("bc-flow-j4", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every "
                               "frame of the window; the actions' loss alone, no history augmentations; the BC's "
                               "optimiser and budget"),
+    "wam-act-reg": ("bc-j4", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every "
+                             "frame of the window, the chunk regressed (objective.action_regression); the actions' "
+                             "loss alone, no history augmentations; the BC's optimiser and budget"),
     "wam-ctx": ("wam-act", "loss only on segments whose history is a whole 30-frame window, as at inference "
                            "(windows of 60 segments, 4 per step)"),
 }

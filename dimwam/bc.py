@@ -29,7 +29,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dimwam.actions import ActionBounds
-from dimwam.flow import add_noise, euler_sample, sample_sigma, velocity_target
+from dimwam.flow import add_noise, euler_sample, sample_sigma, velocity_from_sample, velocity_target
 
 # the batch keys are the world action model's (dimwam/wam.py), so one training loop serves both
 LATENTS, ACTIONS, ACTION_MASK, NUM_FRAMES, START = "latents", "actions", "action_mask", "num_frames", "start"
@@ -116,7 +116,8 @@ class BCPolicy(ActionBounds):
     def act(self, feat, last_action, has_last, noisy=None, sigma=None):
         """feat (N, n, V frame_dim) `frame_features` of the context frames, oldest first; last_action (N, A)
         normalised; has_last (N,) bool (False before the first executed chunk) -> normalised chunk (N, L, A);
-        with objective "flow", the velocity of the noisy chunk `noisy` (N, L, A) at noise levels sigma (N,)."""
+        with objective "flow", the velocity of the noisy chunk `noisy` (N, L, A) at noise levels sigma (N,), or its
+        clean chunk with flow.action_prediction "sample"."""
         N = feat.shape[0]
         feat = feat.reshape(N, -1)  # (N, n V frame_dim)
         last = last_action * has_last[:, None]
@@ -136,8 +137,13 @@ class BCPolicy(ActionBounds):
         fl = self.cfg.flow
         noise = noise_scale * torch.randn((feat.shape[0], self.cfg.bc.chunk, self.action_low.shape[0]),
                                           generator=generator).to(feat.device)
-        return euler_sample(lambda x, s: self.act(feat, last_action, has_last, x, s), noise,
-                            fl.steps_action if steps is None else steps, fl.shift_action)
+        if fl.action_prediction == "sample":
+            def velocity(x, s):
+                return velocity_from_sample(x, self.act(feat, last_action, has_last, x, s), s)
+        else:
+            def velocity(x, s):
+                return self.act(feat, last_action, has_last, x, s)
+        return euler_sample(velocity, noise, fl.steps_action if steps is None else steps, fl.shift_action)
 
     def context_index(self, k):
         """Decision frames k (...) long -> the context frames (..., n) long, oldest first, clamped at frame 0."""
@@ -182,7 +188,8 @@ class BCPolicy(ActionBounds):
             x = target.flatten(0, 1)  # (N, L, A)
             sig = sample_sigma((x.shape[0],), self.cfg.flow.shift_action, generator=generator).to(dev)
             e = torch.randn(x.shape, generator=generator).to(dev)
-            pred, target = self.act(*args, add_noise(x, e, sig), sig), velocity_target(x, e)
+            pred = self.act(*args, add_noise(x, e, sig), sig)
+            target = x if self.cfg.flow.action_prediction == "sample" else velocity_target(x, e)
         else:
             pred = self.act(*args)
         err = ((pred - target.reshape(pred.shape)) ** 2).mean(-1).reshape(tmask.shape)  # (B, S, L)

@@ -14,12 +14,20 @@ Design choices:
 - The loss is an unweighted MSE on the velocity (LingBot-VA weights timesteps by a bell curve; the paper
   only says "diffusion denoising mean-squared error").
 - The adaLN timestep fed to the network is 1000 s (the convention of Wan/LingBot-VA's timesteps).
+- `action_prediction` "sample" (not LingBot-VA's, off by default; issue 22's ladder): the action network predicts the
+  clean chunk x^ instead of the velocity, trained by an MSE on x (the velocity MSE weighted by 1/s^2), and sampling
+  turns it into the velocity v = (x_s - x^) / s of the same Euler integrator (every level it meets is > 0). A small
+  network then need not copy the input noise e through to its output to cancel it, which a velocity network of
+  the CPU scale does not learn well (docs/results.md, the ladder); the same schedule, noise and sampler.
 """
 
 from dataclasses import dataclass
 from typing import Callable
 
 import torch
+
+
+PREDICTIONS = ("velocity", "sample")
 
 
 @dataclass(frozen=True)
@@ -29,6 +37,8 @@ class FlowConfig:
     steps_video: int = 10  # Euler steps per predicted latent frame at inference; a CPU-friendly default
     steps_action: int = 10  # Euler steps per action chunk at inference
     history_sigma_max: float = 0.5  # noisy-history augmentation draws u in [0, this) before the shift (LingBot-VA)
+    # what the network's action output means: "velocity" e - x (LingBot-VA) or "sample", the clean chunk x (above)
+    action_prediction: str = "velocity"
 
     def __post_init__(self):
         for name in ("shift_video", "shift_action"):
@@ -37,6 +47,8 @@ class FlowConfig:
         for name in ("steps_video", "steps_action"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FlowConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.action_prediction not in PREDICTIONS:
+            raise ValueError(f"FlowConfig.action_prediction must be one of {PREDICTIONS}, got {self.action_prediction!r}")
         if not 0 < self.history_sigma_max <= 1:
             raise ValueError(f"FlowConfig.history_sigma_max must be in (0, 1], got {self.history_sigma_max}")
 
@@ -66,6 +78,12 @@ def add_noise(x, noise, sigma):
 def velocity_target(x, noise):
     """The regression target v = e - x of the velocity parameterisation. (B, S, ...) -> (B, S, ...)."""
     return noise - x
+
+
+def velocity_from_sample(x_s, x_hat, sigma):
+    """The velocity (x_s - x^) / s implied by a predicted clean sample x^ at level s: exact for x_s = (1 - s) x^ + s e.
+    x_s, x_hat (B, S, ...); sigma (B, S), every entry > 0 -> (B, S, ...)."""
+    return (x_s - x_hat) / _expand(sigma, x_s)
 
 
 def sigma_schedule(steps: int, shift: float, device=None):

@@ -23,6 +23,7 @@ declare -A RUNG=(
   [bc]="--model bc"
   [bc-flow]="--model bc --set model.bc.objective=flow"
   [bc-flow-j4]="--model bc --set model.bc.objective=flow --set model.bc.chunk=4 --set model.bc.execute=4"
+  [bc-flow-x0]="--model bc --set model.bc.objective=flow --set model.flow.action_prediction=sample"
   [bc-j4]="--model bc --set model.bc.chunk=4 --set model.bc.execute=4"
   # the world action model without memory (the LingBot-VA baseline's network), trained on the actions alone, with
   # the BC reference's optimiser and sample budget and without the history augmentations
@@ -33,9 +34,11 @@ declare -A RUNG=(
   # wam-act, with loss only on segments whose history is a whole window (as at inference): windows of 60 segments,
   # 4 per step (the same tokens per step as 8 of 30)
 )
+# wam-act with the chunk regressed (as the BC reference's) instead of denoised: the network alone against the BC head
+RUNG[wam-act-reg]="${RUNG[wam-act]} --set model.objective.action_regression=true"
 RUNG[wam-ctx]="${RUNG[wam-act]/--set train.batch_size=8/--set train.batch_size=4} --set model.objective.full_context=true
   --set model.objective.segments=60"
-ORDER=(bc bc-flow bc-flow-j4 bc-j4 wam-act wam-ctx)
+ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-ctx)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
 mkdir -p "$LOGS" "$OUT"

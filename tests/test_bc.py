@@ -117,6 +117,44 @@ def test_flow_objective_trains_on_the_velocity_and_samples_by_euler(one_thread):
         assert torch.equal(a, b)
 
 
+def test_flow_sample_prediction_trains_on_the_clean_chunk_and_samples_by_the_same_euler(one_thread):
+    """flow.action_prediction "sample": the loss is the chunk MSE of the network's output at a drawn level (not
+    the velocity's), and sampling integrates v = (x_s - x^) / s, so one step from noise lands on x^(e, 1)."""
+    m, p = _model(objective="flow")
+    p = override(p, ["model.flow.action_prediction=sample"])
+    m = BCPolicy(p.model)
+    batch = _batch(B=1)
+    batch["start"] = torch.tensor([5])
+    loss, _ = m.loss(batch, torch.Generator().manual_seed(0))
+    # the same draws as the loss: one level per decision, then the noise
+    g = torch.Generator().manual_seed(0)
+    J, L, S = p.model.backbone.actions_per_segment, p.model.bc.chunk, p.model.objective.segments
+    n = min(S, 20 - 5)
+    sig = torch.rand((n,), generator=g)
+    e = torch.randn((n, L, 8), generator=g)
+    a = F.pad(m.normalize_actions(batch["actions"]), (0, 0, 0, L))
+    mask = F.pad(batch["action_mask"], (0, L))
+    num = den = 0.0
+    with torch.no_grad():
+        for i, k in enumerate(range(5, 5 + n)):
+            feat = m.frame_features(batch["latents"][0, m.context_index(torch.tensor(k))])[None]
+            x = a[0, J * k:J * k + L]
+            x_s = (1 - sig[i]) * x + sig[i] * e[i]
+            err = ((m.act(feat, a[0, J * k - 1][None], torch.tensor([True]), x_s[None], sig[i:i + 1])[0] - x) ** 2).mean(-1)
+            num, den = num + float((err * mask[0, J * k:J * k + L]).sum()), den + float(mask[0, J * k:J * k + L].sum())
+    assert float(loss.detach()) == pytest.approx(num / den, rel=1e-4)
+    feat = m.frame_features(batch["latents"][0, m.context_index(torch.tensor(7))])[None]
+    last, has = torch.zeros(1, 8), torch.tensor([True])
+    with torch.no_grad():
+        e = torch.randn(1, L, 8, generator=torch.Generator().manual_seed(3))
+        one = m.sample(feat, last, has, torch.Generator().manual_seed(3), steps=1)
+        assert torch.allclose(one, m.act(feat, last, has, e, torch.ones(1)), atol=1e-6)
+        many = m.sample(feat, last, has, torch.Generator().manual_seed(3), steps=4)
+        assert torch.isfinite(many).all() and not torch.allclose(many, one)
+    with pytest.raises(ValueError, match="action_prediction"):
+        override(p, ["model.flow.action_prediction=epsilon"])
+
+
 def test_execute_must_be_a_whole_number_of_segments():
     with pytest.raises(ValueError, match="multiple"):
         _model(chunk=8, execute=6)
