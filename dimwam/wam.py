@@ -49,6 +49,9 @@ Design choices (where the paper and DESIGN.md are silent):
   on the actions, and `predict` integrates one Euler step from zero noise, x = -v(0, 1): the same network and
   interface, a regressed chunk instead of a denoised one (the behaviour-cloning reference learned the motor skill
   regressed and lost it denoised, docs/results.md).
+- Clean-chunk prediction (`flow.action_prediction = "sample"`, not LingBot-VA's; dimwam/flow.py): the action
+  head predicts the clean chunk x^ at its noise level, the loss is the MSE to x, and `predict` integrates the
+  implied velocity (x_s - x^) / s with the same Euler steps; the video head keeps the velocity.
 - Loss reductions: video MSE averaged per frame, then over segments; action MSE averaged over the valid actions
   of each segment, then over segments (LingBot-VA's per-frame normalisation); both exclude segment 0.
 - Progress targets use i over the episode's T frames: y_i = min(floor(B i / (T - 1)), B - 1) (eq:progress_loss).
@@ -63,7 +66,7 @@ import torch.nn.functional as F
 from dimwam.actions import ActionBounds
 from dimwam.backbone import Backbone, Tokens, block_mask, cat_tokens, hide_history, memory_mask, partition
 from dimwam.config import ModelConfig
-from dimwam.flow import add_noise, euler_sample, sample_sigma
+from dimwam.flow import add_noise, euler_sample, sample_sigma, velocity_from_sample
 from dimwam.memory import DHEM, MemoryReadout, MemoryState, diversity_loss, progress_targets, write_events
 
 # batch keys of `WorldActionModel.loss`
@@ -358,7 +361,9 @@ class WorldActionModel(ActionBounds):
         n_seg = seg_valid.sum().clamp_min(1)
         l_video = ((vv - (ev - z)) ** 2).flatten(2).mean(-1)  # (B, S) per-frame MSE on the velocity
         l_video = (l_video * seg_valid).sum() / n_seg
-        l_action = ((va - (ea - a)) ** 2).mean(-1) * a_valid  # (B, S, J) masked
+        # the action head's output is the velocity e - x, or (flow.action_prediction "sample") the clean chunk x
+        a_target = a if fl.action_prediction == "sample" else ea - a
+        l_action = ((va - a_target) ** 2).mean(-1) * a_valid  # (B, S, J) masked
         has = a_valid.any(-1)  # (B, S)
         l_action = ((l_action.sum(-1) / a_valid.sum(-1).clamp_min(1)) * has).sum() / has.sum().clamp_min(1)
         total = obj.lambda_video * l_video + l_action  # eq:complete_objective (lambda_video = 1 there)
@@ -544,7 +549,8 @@ class StreamingPolicy:
 
         def velocity_action(x, sigma):
             hidden, _ = self._run(bb.action_tokens(x[:, None], sigma[:, None], f, seg, True), i, context, memory)
-            return bb.action_head(hidden)[:, 0]
+            out = bb.action_head(hidden)[:, 0]
+            return velocity_from_sample(x, out, sigma) if fl.action_prediction == "sample" else out
 
         actions = euler_sample(velocity_action, noise_a, steps_action, fl.shift_action)  # (B, J, A) normalised
         progress = None

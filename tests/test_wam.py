@@ -145,6 +145,34 @@ def test_action_regression_is_deterministic_in_training_and_at_inference():
     assert not torch.equal(a, b)
 
 
+def test_sample_prediction_is_the_negated_velocity_head_under_regression():
+    """flow.action_prediction "sample": the action head's output is the clean chunk. Under action regression (level
+    1, zero noise) the velocity target is -x, so a sample-predicting model equals a velocity-predicting one whose
+    action head is negated: the same action loss, and the same predicted chunk through v = (x_s - x^) / s."""
+    base = get_preset("debug/lingbot-va").model
+    obj = replace(base.objective, action_regression=True, noisy_history_p=0.0, kv_dropout=0.0)
+    vel = replace(base, objective=obj)
+    smp = replace(vel, flow=replace(vel.flow, action_prediction="sample"))
+    a, b = _model(smp), _model(vel)
+    with torch.no_grad():
+        for name in ("weight", "bias"):  # away from the adaLN-Zero start, where both heads output 0
+            w = a.get_parameter(f"backbone.action_out.{name}")
+            w.copy_(torch.randn(w.shape, generator=torch.Generator().manual_seed(1)))
+            b.get_parameter(f"backbone.action_out.{name}").copy_(-w)
+    batch = _batch()
+    la, lb = (m.loss(batch, generator=torch.Generator().manual_seed(0))[1]["action"] for m in (a, b))
+    assert torch.allclose(la, lb, rtol=1e-5) and la > 0
+    chunks = []
+    for m in (a, b):
+        pol = m.stream(TEXT, batch=1)
+        pol.observe(_frame(1))
+        chunks.append(pol.predict(generator=torch.Generator().manual_seed(0), skip_video=True)[1])
+    assert torch.allclose(chunks[0], chunks[1], atol=1e-5)
+    flow = replace(base, flow=replace(base.flow, action_prediction="sample"))  # with noise the two differ
+    lf = _model(flow).loss(batch, generator=torch.Generator().manual_seed(0))[1]["action"]
+    assert not torch.allclose(lf, _model(base).loss(batch, generator=torch.Generator().manual_seed(0))[1]["action"])
+
+
 def test_full_context_loss_drops_segments_whose_history_the_window_start_cut():
     """objective.full_context: in a window starting mid-episode only segments at position >= W - 1 carry loss (their
     actions may change freely elsewhere); a window from frame 0 keeps every segment."""
