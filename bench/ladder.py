@@ -46,6 +46,10 @@ RUNGS = {
     "wam-act-reg": ("bc-j4", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every "
                              "frame of the window, the chunk regressed (objective.action_regression); the actions' "
                              "loss alone, no history augmentations; the BC's optimiser and budget"),
+    "wam-act-x0": ("wam-act", "the action head predicts the clean chunk instead of the velocity (bc-flow-x0's "
+                              "change)"),
+    "wam-vid-x0": ("wam-act-x0", "the video loss back (lambda_video 1: the future latents denoised beside the "
+                                 "actions, which still do not see the imagined frame)"),
     "wam-ctx": ("wam-act", "loss only on segments whose history is a whole 30-frame window, as at inference "
                            "(windows of 60 segments, 4 per step)"),
 }

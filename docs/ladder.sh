@@ -36,9 +36,14 @@ declare -A RUNG=(
 )
 # wam-act with the chunk regressed (as the BC reference's) instead of denoised: the network alone against the BC head
 RUNG[wam-act-reg]="${RUNG[wam-act]} --set model.objective.action_regression=true"
+# wam-act with the flow network predicting the clean chunk (bc-flow-x0's change)
+RUNG[wam-act-x0]="${RUNG[wam-act]} --set model.flow.action_prediction=sample"
+# wam-act-x0 with the video loss back (the world action model's joint objective; the actions still do not see
+# the imagined frame, as the suite's recipe)
+RUNG[wam-vid-x0]="${RUNG[wam-act-x0]/--set model.objective.lambda_video=0/--set model.objective.lambda_video=1}"
 RUNG[wam-ctx]="${RUNG[wam-act]/--set train.batch_size=8/--set train.batch_size=4} --set model.objective.full_context=true
   --set model.objective.segments=60"
-ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-ctx)
+ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-act-x0 wam-vid-x0 wam-ctx)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
 mkdir -p "$LOGS" "$OUT"
