@@ -246,7 +246,7 @@ def with_memory(preset: Preset, shape: str, progress_head: bool = True) -> Prese
 MODELS = ("wam", "bc")
 # how the BC reference trains, per preset: its own optimiser settings, not the world action model's (a regression
 # MLP takes a higher rate and larger batches); default: 240 decisions per step, 3,000 steps in 13-17 min of step time
-# on one core beside other jobs (docs/results.md, session 15)
+# on one core beside other jobs (docs/notebook.md, session 15)
 BC_TRAIN = {
     "debug": {"lr": 1e-3},
     "default": {"lr": 1e-3, "batch_size": 8, "steps": 3000, "warmup": 100, "lr_schedule": "cosine", "weight_decay": 1e-4},

@@ -11,7 +11,7 @@
 #   EPISODES [50]   rollouts per task and model      CKPT [data/ckpt]   checkpoints: CKPT/TASK/<model>
 #   OUT [data/eval/suite]   evaluation dir           SET []   extra `dimwam train --set` assignments, e.g.
 #                                                             SET="model.backbone.patch=2" (for every model);
-#                                                             the settings of docs/results.md session 5:
+#                                                             the settings of docs/notebook.md session 5:
 #                                                             SET="model.objective.action_history_dropout=1
 #                                                             model.objective.skip_video_prob=1 train.steps=6000"
 #   MODELS [lingbot-va dimwam]   the models, each a configuration of one implementation: lingbot-va (no

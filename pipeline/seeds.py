@@ -46,7 +46,7 @@ def balanced_seeds(n: int, start: int, value_of, values: tuple, rank: int = 0, w
     A seed is taken while its value (`value_of(seed)`, read from the seed alone) has fewer seeds than its quota
     (n // k, one more for the first n % k values); each seed still fixes its whole episode, and the list depends
     only on (n, start), so `--resume` and every rank see the same one. Why: a model trained on a lopsided draw
-    can score above chance by always choosing the commoner answer (docs/results.md, session 9).
+    can score above chance by always choosing the commoner answer (docs/notebook.md, session 9).
     """
     train_seeds(n, start)  # the same checks on n and start
     k = len(values)
