@@ -108,7 +108,7 @@ class ModelConfig:
 
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
-    memory: MemoryConfig | None = field(default_factory=lambda: MemoryConfig(dim=128, proj_dim=32))  # 8 x 12 DHEM
+    memory: MemoryConfig | None = field(default_factory=MemoryConfig)  # 8 x 12 DHEM at the default width
     progress_head: bool = True  # the auxiliary progress objective (Sec. III-E); needs memory
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     # the behaviour-cloning reference (dimwam/bc.py) instead of the world action model; it reads the backbone's

@@ -60,8 +60,8 @@ EPS = 1e-8  # cosine denominator clamp: zero tokens (empty slots) have cosine 0 
 class MemoryConfig:
     banks: int = 8  # K; the paper's eight banks (Sec. IV, implementation details)
     slots: int = 12  # N; the paper's 12 slots per bank; >= 4 so a middle pair can merge
-    dim: int = 256  # D; must equal the backbone width the memory tokens are read into
-    proj_dim: int = 64  # d_r of the shared W_q, W_h; the paper gives no value, a quarter of D
+    dim: int = 128  # D; must equal the backbone width the memory tokens are read into (the default's 128)
+    proj_dim: int = 32  # d_r of the shared W_q, W_h; the paper gives no value, a quarter of D
     ffn_mult: int = 4  # hidden width of the writer FFN as a multiple of D, the transformer convention
     progress_bins: int = 10  # B = 10 progress bins (Sec. IV)
     tau: float | None = None  # temporal decay of eq:merge_priority; None means N - 1, as in the paper

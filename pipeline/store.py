@@ -34,7 +34,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 from collections import Counter
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
@@ -197,14 +196,6 @@ class EpisodeStore:
     def attrs(self) -> dict[str, Any]:
         """Root attributes (a copy); includes schema_version and the creator's configuration."""
         return dict(self._g.attrs)
-
-    def update_attrs(self, **kv: Any) -> None:
-        """Merge creator-level attributes (not the reserved ones) into the root, atomically."""
-        self._require_writable()
-        kv = _jsonable(kv, "store attrs")
-        if clash := [k for k in RESERVED_ATTRS if k in kv]:
-            raise StoreError(f"store attrs {clash} are reserved by the store; rename them")
-        self._g.attrs.put({**self._g.attrs, **kv})
 
     @property
     def step_keys(self) -> list[str]:
@@ -540,9 +531,3 @@ class EpisodeStore:
 
     def __repr__(self) -> str:
         return f"EpisodeStore({str(self.path)!r}, mode={self.mode!r}, episodes={self.n_episodes}, steps={self.n_steps}, frames={self.n_frames})"
-
-
-def remove_store(path: str | os.PathLike) -> None:
-    """Delete a store directory (only if it is a dimwam dataset, so a typo cannot delete something else)."""
-    EpisodeStore.open(path)
-    shutil.rmtree(path)

@@ -267,7 +267,7 @@ def _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step,
             segs += int((batch["num_frames"] - batch["start"]).sum())
         if not math.isfinite(sums["total"]):
             raise DimwamError(f"the loss became {sums['total']} at step {step}; the last good checkpoint "
-                              f"(step {last_good}) is kept in {out}; lower the learning rate (--lr) and --resume")
+                              f"(step {last_good}) is kept in {out}; lower the learning rate (--set train.lr=...) and --resume")
         gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
         opt.step()
         dt = time.perf_counter() - t0
