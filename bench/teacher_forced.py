@@ -39,7 +39,12 @@ def checkpoints_on(data: str, ckpts, episodes: int):
     for ck in ckpts:
         model, _, run, step = load_model(Path(ck))
         n = run.frame_subsample[next(iter(run.frame_subsample))]
-        yield ck, model, step, load_episodes(open_stores([data]), frame_subsample=lambda tmc: n)[:episodes]
+        stores = open_stores([data])
+        seen = {s.attrs.get("encoder_id") for s in stores}
+        if run.encoder_id is not None and seen != {run.encoder_id}:  # another encoder's latents mean nothing to it
+            raise SystemExit(f"{ck} was trained on latents of encoder {run.encoder_id}, {data} holds {sorted(map(str, seen))}; "
+                             f"encode it with that one: `dimwam encode {data} --encoder ENCODER --force`")
+        yield ck, model, step, load_episodes(stores, frame_subsample=lambda tmc: n)[:episodes]
 
 
 def decisions(model, episode, segments: int, action_history=None, start: int = 0, seed: int = 0, **predict):
