@@ -31,6 +31,8 @@ RUNGS = {
     "bc-flow-x0": ("bc-flow", "the flow network predicts the clean chunk instead of the velocity (flow."
                               "action_prediction sample: an MSE on the chunk at a drawn noise level; the same "
                               "sampler, v = (x_s - x^) / s)"),
+    "bc-flow-x0-bal": ("bc-flow-x0", "swap_blocks: 60 demonstrations balanced over the 6 start layouts, 10 each "
+                                     "(`dimwam collect --balance`; the 50 of the other rungs hold 12/2/5/10/8/13)"),
     "bc-flow-j4-n0": ("bc-flow-j4", "replayed with noise scale 0 (deterministic chunks)"),
     "bc-flow-j4-bin": ("bc-flow-j4", "replayed with the gripper command executed as its sign"),
     "bc-flow-s1n0": ("bc-flow", "replayed in one Euler step from zero noise (the flow model's estimate of the mean "
