@@ -44,6 +44,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from dimwam import observation
+
 
 @dataclass(frozen=True)
 class BackboneConfig:
@@ -53,11 +55,11 @@ class BackboneConfig:
     ffn_mult: int = 4  # MLP hidden width as a multiple of D, the transformer convention
     latent_channels: int = 8  # C of the frozen image autoencoder (encoder.py)
     latent_size: int = 8  # h = w of one camera's latent: 64 px / 8
-    cameras: int = 2  # V: "head" and "front" (DESIGN.md §3)
+    cameras: int = len(observation.CAMERAS)  # V; in a preset, len(data.cameras) (dimwam.config.Preset)
     patch: int = 4  # p: 4x4 latent patches, 4 tokens per camera at 64 px; LingBot-VA's 2x2 costs 2x per segment here
     action_dim: int = 8  # A: 7 absolute joint positions + gripper (DESIGN.md §3)
     actions_per_segment: int = 4  # J: 4 actions per latent frame, as LingBot-VA
-    window: int = 30  # W: segments of local context a token can see, its own included (paper: 30 frames)
+    window: int = observation.WINDOW  # W: segments of local context a token can see, its own included (paper: 30)
     text_vocab: int = 1024  # hashed word vocabulary of the instruction embedding
     text_len: int = 32  # instruction tokens kept (BOS + words), longer instructions are truncated
     freq_dim: int = 64  # sinusoidal features of the timestep before its MLP

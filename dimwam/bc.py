@@ -28,6 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from dimwam import observation
 from dimwam.actions import ActionBounds
 from dimwam.flow import add_noise, euler_sample, sample_sigma, velocity_from_sample, velocity_target
 
@@ -42,7 +43,7 @@ OBJECTIVES = ("mse", "flow")
 class BCConfig:
     """The behaviour-cloning reference (`dimwam train --model bc`)."""
 
-    window: int = 30  # segments of context, the world action model's window (paper: 30 frames)
+    window: int = observation.WINDOW  # segments of context, the world action model's window (paper: 30 frames)
     frame_every: int = 3  # every 3rd frame of the window: 10 frames, what the reference measured with
     chunk: int = 16  # actions predicted per decision (Diffusion Policy's horizon 16)
     execute: int = 8  # of them run before the next decision (receding horizon; DP's 8)

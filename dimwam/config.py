@@ -27,6 +27,7 @@ import difflib
 import json
 from dataclasses import dataclass, field, replace
 
+from dimwam import observation
 from dimwam.backbone import BackboneConfig
 from dimwam.bc import BCConfig
 from dimwam.encoder import EncoderConfig
@@ -165,11 +166,12 @@ class TrainConfig:
 class DataConfig:
     """What the dataset must provide for this model."""
 
-    cameras: tuple[str, ...] = ("head", "front")  # no wrist view: it leaks the answer (paper Table I)
-    image_size: int = 64  # rendered frame size; the autoencoder's input
-    frame_stride: int = 4  # control steps per rendered frame (= actions per latent frame at stride 1)
-    stride_m1: int = 1  # input-frame subsampling for M(1) tasks (paper: 1)
-    stride_mn: int = 2  # input-frame subsampling for M(n) tasks (paper: 2)
+    # defaults: dimwam/observation.py, the one source of the observation settings
+    cameras: tuple[str, ...] = observation.CAMERAS  # names, compared with the dataset's (pipeline/train_run.py)
+    image_size: int = observation.IMAGE_SIZE  # rendered frame size; the autoencoder's input
+    frame_stride: int = observation.FRAME_STRIDE  # control steps per rendered frame (= actions per latent frame)
+    stride_m1: int = observation.TMC_STRIDE["M(1)"]  # input-frame subsampling for M(1) tasks (paper: 1)
+    stride_mn: int = observation.TMC_STRIDE["M(n)"]  # input-frame subsampling for M(n) tasks (paper: 2)
 
     def __post_init__(self):
         if not self.cameras:
@@ -185,6 +187,12 @@ class DataConfig:
         return self.stride_m1 if tmc == "M(1)" else self.stride_mn
 
 
+# fields a Preset derives from others, never set on their own: field -> its source
+DERIVED = {"encoder.image_size": "data.image_size", "model.backbone.cameras": "data.cameras",
+           "model.backbone.latent_channels": "encoder.latent_channels",
+           "model.backbone.latent_size": "data.image_size and encoder.widths"}
+
+
 @dataclass(frozen=True)
 class Preset:
     name: str
@@ -195,14 +203,15 @@ class Preset:
     variant: str | None = None  # which of VARIANTS this is; None = the preset's own DiM-WAM memory
 
     def __post_init__(self):
-        b, e, d = self.model.backbone, self.encoder, self.data
-        if e.image_size != d.image_size:
-            raise ValueError(f"encoder.image_size ({e.image_size}) != data.image_size ({d.image_size})")
-        if (e.latent_channels, e.latent_size) != (b.latent_channels, b.latent_size):
-            raise ValueError(f"encoder latents {e.latent_channels}x{e.latent_size}x{e.latent_size} do not match the "
-                             f"backbone's {b.latent_channels}x{b.latent_size}x{b.latent_size}")
-        if b.cameras != len(d.cameras):
-            raise ValueError(f"backbone.cameras ({b.cameras}) != number of data cameras ({len(d.cameras)})")
+        """Derive the shape fields (DERIVED) from the data and encoder configs: one source for each."""
+        d = self.data
+        e = self.encoder if self.encoder.image_size == d.image_size else replace(self.encoder, image_size=d.image_size)
+        b = self.model.backbone
+        shape = {"cameras": len(d.cameras), "latent_channels": e.latent_channels, "latent_size": e.latent_size}
+        if any(getattr(b, k) != v for k, v in shape.items()):
+            b = replace(b, **shape)
+        object.__setattr__(self, "encoder", e)  # frozen: derived once, here
+        object.__setattr__(self, "model", replace(self.model, backbone=b))
 
     def for_task(self, tmc: str) -> "Preset":
         """The preset with the paper's stride for a task category: J = frame_stride x stride actions per segment."""
@@ -280,10 +289,10 @@ def _debug() -> Preset:
     D = 32
     return Preset(
         name="debug",
-        encoder=EncoderConfig(image_size=32, latent_channels=4, widths=(8, 16, 16)),  # 32 px -> 4 x 4 x 4
+        encoder=EncoderConfig(latent_channels=4, widths=(8, 16, 16)),  # at data.image_size 32: 4 x 4 x 4
         model=ModelConfig(
-            backbone=BackboneConfig(d_model=D, layers=2, heads=2, ffn_mult=2, latent_channels=4, latent_size=4,
-                                    patch=2, window=4, text_vocab=64, text_len=16, freq_dim=16),
+            backbone=BackboneConfig(d_model=D, layers=2, heads=2, ffn_mult=2, patch=2, window=4, text_vocab=64,
+                                    text_len=16, freq_dim=16),
             flow=FlowConfig(steps_video=2, steps_action=2),
             memory=MemoryConfig(banks=2, slots=4, dim=D, proj_dim=8, ffn_mult=2, progress_bins=4),
             objective=ObjectiveConfig(segments=6),
@@ -307,9 +316,9 @@ def _paper() -> Preset:
     D = 512  # a GPU-sized backbone; the paper fine-tunes the 5.3B LingBot-VA, which cannot be reproduced here
     return Preset(
         name="paper",
-        encoder=EncoderConfig(image_size=128, latent_channels=8, widths=(32, 64, 128)),  # 128 px -> 8 x 16 x 16
+        encoder=EncoderConfig(latent_channels=8, widths=(32, 64, 128)),  # at data.image_size 128: 8 x 16 x 16
         model=ModelConfig(
-            backbone=BackboneConfig(d_model=D, layers=12, heads=8, latent_size=16, patch=2, window=30),  # LingBot-VA 2x2
+            backbone=BackboneConfig(d_model=D, layers=12, heads=8, patch=2, window=30),  # LingBot-VA 2x2
             memory=MemoryConfig(banks=8, slots=12, dim=D, proj_dim=128, progress_bins=10),  # 8 x 12, B = 10
             objective=ObjectiveConfig(lambda_div=1e-3, lambda_prog=1e-2, kv_dropout=0.3, truncation=4, segments=30),
         ),
@@ -337,7 +346,7 @@ def override(preset: Preset, assignments) -> Preset:
     PATH names fields of the nested config (see `dimwam train --help` for where they live); VALUE is parsed as
     JSON (numbers, true/false, null, lists) and must have the type the field holds, ints accepted for floats.
     All assignments are made first and every config's own checks run once on the result, so fields that must
-    agree (data.cameras and model.backbone.cameras) can be changed together. A typo gets a "did you mean";
+    agree can be changed together; the shape fields of DERIVED follow their sources. A typo gets a "did you mean";
     the errors are PresetErrors.
     """
     if not assignments:
@@ -351,6 +360,8 @@ def override(preset: Preset, assignments) -> Preset:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw  # a bare string
+        if path in DERIVED:
+            raise PresetError(f"--set {path}: it follows {DERIVED[path]}; set that instead")
         _assign(d, path.split("."), value, path)
     try:
         return config_from_dict(Preset, d)

@@ -22,15 +22,19 @@ def evidence_visible(info: dict, window: int, stride: int) -> bool:
     return end > d - window * stride
 
 
-def audit(infos: list[dict], cameras: list[str], window: int, stride: int, leaks: dict[str, dict] | None = None) -> list[dict]:
-    """One row per task: episodes, fraction with evidence in the window, leaking cameras, chance level."""
-    if window < 1 or stride < 1:
+def audit(infos: list[dict], cameras: list[str], window: int, stride: int | dict[str, int],
+          leaks: dict[str, dict] | None = None) -> list[dict]:
+    """One row per task: episodes, fraction with evidence in the window, leaking cameras, chance level.
+    stride: control steps between the window's frames, one for every task or per task name."""
+    strides = stride if isinstance(stride, dict) else None
+    if window < 1 or min(strides.values() if strides else [stride]) < 1:
         raise DimwamError(f"--window and --stride must be >= 1, got {window} and {stride}")
     by_task = defaultdict(list)
     for i in infos:
         by_task[i["task"]].append(i)
     rows = []
     for task, eps in by_task.items():
+        stride = strides[task] if strides else stride
         inside = sum(evidence_visible(i, window, stride) for i in eps)
         leak = sorted(c for c in cameras if c in (leaks or {}).get(task, {}))
         k = eps[0].get("n_choices") or 0

@@ -1,6 +1,7 @@
 """Options of `dimwam train` → (preset, episodes, run info), with the checks that must fail fast (issue 5)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pipeline.dataset import load_episodes, open_stores
@@ -40,6 +41,10 @@ def prepare(dirs: list[Path], preset_name: str, memory: str | None, progress_hea
         raise DimwamError(f"the latents are {tuple(lat.shape[1:])} but preset {preset_name!r} expects {want}; "
                           f"run `dimwam encode DIR --preset {preset_name} --force`")
     a = stores[0].attrs
+    if list(a["cameras"]) != list(preset.data.cameras):  # names, not only the count the latent shape checks
+        raise DimwamError(f"the data's cameras are {','.join(a['cameras'])}, preset {preset_name!r} expects "
+                          f"{','.join(preset.data.cameras)}; collect with --cameras {','.join(preset.data.cameras)} "
+                          f"or train with --set 'data.cameras={json.dumps(list(a['cameras']))}'")
     if int(a["frame_stride"]) != preset.data.frame_stride:
         raise DimwamError(f"the data has frame stride {a['frame_stride']}, preset {preset_name!r} expects "
                           f"{preset.data.frame_stride}; collect with --frame-stride {preset.data.frame_stride}")

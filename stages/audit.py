@@ -3,15 +3,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import typer
+
+from dimwam import observation
 
 
 def audit(
     path: Path = typer.Argument(..., help="A collection dir (with dataset.zarr) or a dataset.zarr."),
-    cameras: str = typer.Option("head,front", "--cameras", help="Comma-separated camera set to audit."),
-    window: int = typer.Option(30, "--window", help="Local window, in frames."),
-    stride: int = typer.Option(4, "--stride", help="Control steps between the window's frames."),
+    cameras: str = typer.Option(",".join(observation.CAMERAS), "--cameras", help="Comma-separated camera set to audit."),
+    window: int = typer.Option(observation.WINDOW, "--window", help="Local window, in frames."),
+    stride: Optional[int] = typer.Option(None, "--stride", help="Control steps between the window's frames "
+                                         "[default: the dataset's frame stride x the task's input-frame stride]."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON rows instead of a Markdown table."),
 ):
     """Whether the memory evidence is inside the local window at the decision point, per task, and the
@@ -24,5 +28,8 @@ def audit(
     infos = store.infos()
     cams = [c.strip() for c in cameras.split(",") if c.strip()]
     leaks = {t: task_class(t).leaking_cameras for t in {i["task"] for i in infos}}
+    if stride is None:  # the window as the model sees it: one frame every frame_stride x TMC_STRIDE[tmc] steps
+        fs = int(store.attrs["frame_stride"])
+        stride = {i["task"]: fs * observation.TMC_STRIDE[i["tmc"]] for i in infos}
     rows = run(infos, cams, window, stride, leaks)
     typer.echo(json.dumps(rows) if as_json else audit_markdown(rows))

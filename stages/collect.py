@@ -6,6 +6,7 @@ from typing import List
 
 import typer
 
+from dimwam import observation
 from pipeline.seeds import balanced_seeds, rank_world, train_seeds
 from stages.progress import Progress
 
@@ -17,9 +18,9 @@ def collect(
     seed: int = typer.Option(0, "--seed", help="First demonstration seed (seeds >= 1,000,000 are reserved for evaluation)."),
     workers: int = typer.Option(2, "--workers", "-w", help="Parallel simulator processes (0: in this process)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted collection in OUT to exactly N episodes."),
-    image_size: int = typer.Option(64, "--image-size", help="Camera resolution in pixels (square)."),
-    cameras: str = typer.Option("head,front", "--cameras", help="Comma-separated cameras: head, front, wrist."),
-    frame_stride: int = typer.Option(4, "--frame-stride", help="Render one frame every this many control steps."),
+    image_size: int = typer.Option(observation.IMAGE_SIZE, "--image-size", help="Camera resolution in pixels (square)."),
+    cameras: str = typer.Option(",".join(observation.CAMERAS), "--cameras", help="Comma-separated cameras: head, front, wrist."),
+    frame_stride: int = typer.Option(observation.FRAME_STRIDE, "--frame-stride", help="Render one frame every this many control steps."),
     balance: bool = typer.Option(False, "--balance", help="Choose seeds from --seed upward so that every answer "
                                  "(memory value) has an equal share of each task's episodes."),
 ):

@@ -118,6 +118,22 @@ def test_audit_command_matches_the_library(cli, small_store):
     assert (row["visible"], row["min_gap_steps"], row["chance"]) == ("50%", 80, pytest.approx(0.625))
 
 
+def test_audit_command_takes_the_window_the_model_sees_from_the_dataset(cli, tmp_path):
+    """Without --stride: the dataset's frame stride x the task's input-frame stride (M(n) tasks see every 2nd
+    frame), per task; a dataset collected at --frame-stride 8 widens the window with it."""
+    for frame_stride, tmc, want in ((4, "M(1)", 120), (8, "M(1)", 240), (4, "M(n)", 240)):
+        path = tmp_path / f"s{frame_stride}{tmc}" / "dataset.zarr"
+        store = EpisodeStore.create(path, {"frame_stride": frame_stride})
+        store.append_episode({"action": np.zeros((300, 8), np.float32)},
+                             {"frame_step": np.arange(0, 300, frame_stride, dtype=np.int32)},
+                             {**info(100, 250), "success": True, "tmc": tmc})
+        proc = cli("audit", path, "--json")
+        assert proc.returncode == 0, proc.stderr
+        (row,) = json.loads(proc.stdout)
+        assert (row["window"], row["window_steps"]) == (30, want), (frame_stride, tmc, row)
+        assert row["visible"] == ("Yes" if want > 150 else "No")  # the evidence ends 150 steps before
+
+
 def test_audit_command_markdown_with_the_wrist_view(cli, small_store):
     proc = cli("audit", small_store, "--cameras", "head,front,wrist", "--window", 10, "--stride", 4)
     assert proc.returncode == 0, proc.stderr

@@ -175,6 +175,21 @@ def test_instruction_in_episode_info_is_the_same(runs):
     assert {rec.info["instruction"] for rec in runs.recs.values()} == {task_class(runs.name).instruction}
 
 
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "observe_and_pick_up" else pytest.mark.slow)
+                                  for n in TASK_NAMES])
+def test_the_evidence_gap_follows_a_non_default_frame_stride(name):
+    """At --frame-stride 8 the model's window spans twice the control steps: the expert must wait out that window
+    (its gap comes from the env's own stride, not the default 4), and still succeed within the horizon."""
+    env = make_task(name, EnvConfig(frame_stride=8))
+    try:
+        info = run_episode(env, 0, ExpertDriver(), render=False).info
+    finally:
+        env.close()
+    gap = WINDOW_FRAMES * 8 * TMC_STRIDE[task_class(name).tmc]
+    assert env.min_gap_steps() > gap and info["success"]
+    assert info["decision_step"] - info["evidence"][1] > gap, info
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", TASK_NAMES)
 def test_expert_100_seeds(name):

@@ -157,6 +157,15 @@ def test_train_bad_inputs(encoded, tmp_path):
     assert not (tmp_path / "busy").exists()
     # latents of another preset's shape
     assert_user_error(run_cli("train", encoded, "--out", tmp_path / "y", "--preset", "default"), "--preset default")
+    # the same number of cameras under other names: the latent shape agrees, the names do not
+    import zarr
+
+    swapped = tmp_path / "swapped"
+    shutil.copytree(encoded, swapped)
+    zarr.open_group(str(swapped / "dataset.zarr"), mode="r+").attrs["cameras"] = ["front", "head"]
+    assert_user_error(run_cli("train", swapped, "--out", tmp_path / "z", "--preset", "debug"),
+                      "cameras are front,head", "expects head,front")
+    assert not (tmp_path / "z").exists()
 
 
 def test_empty_dataset_is_refused(tmp_path):

@@ -555,14 +555,18 @@ def test_override_sets_nested_fields_with_their_types_and_checks():
     from dimwam.config import PresetError, override
 
     p = override(get_preset("default"), ["model.backbone.patch=2", "train.lr=1", "model.objective.skip_video_prob=0.5",
-                                         "data.cameras=[\"head\"]", "model.backbone.cameras=1"])
+                                         "data.cameras=[\"head\"]"])
+    # the backbone's camera count follows data.cameras (DERIVED), and its latent shape the encoder's
     assert p.model.backbone.patch == 2 and p.model.backbone.tokens_per_frame == 16  # 1 camera x (8 / 2)^2
+    q = override(get_preset("default"), ["data.image_size=32", "encoder.latent_channels=4"])
+    assert (q.encoder.image_size, q.model.backbone.latent_size, q.model.backbone.latent_channels) == (32, 4, 4)
     assert p.train.lr == 1.0 and isinstance(p.train.lr, float) and p.data.cameras == ("head",)
     assert p.model.objective.skip_video_prob == 0.5
     assert override(get_preset("default"), []) == get_preset("default")
     for bad, needle in [("model.backbone.pach=2", "did you mean 'patch'"), ("train.lr=fast", "expected a float"),
                         ("train.steps=0", "steps must be >= 1"), ("model=1", "whole config"), ("oops", "PATH=VALUE"),
-                        ("data.cameras=[\"head\"]", "number of data cameras"),  # Preset's cross-field check
+                        ("model.backbone.cameras=1", "follows data.cameras"),  # derived, not set on its own
+                        ("data.image_size=36", "must be divisible"),  # the encoder's check, on the derived size
                         ("model.progress_head=1", "expected a bool"),
                         ("model.objective.action_history_dropout=1.5", "must be in"),
                         ("model.objective.history_actions=0", "history_actions must be >= 1"),

@@ -26,6 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from dimwam import observation
 from pipeline.errors import DimwamError
 
 
@@ -68,9 +69,9 @@ GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
 class EnvConfig:
     """How the world is simulated and observed; stored in every dataset and checkpoint."""
 
-    cameras: tuple[str, ...] = ("head", "front")  # no wrist view: it leaks the answer (paper Table I)
-    image_size: int = 64  # 64 px suffices for the motions (DESIGN.md §5 "Scale measured here")
-    frame_stride: int = 4  # one rendered frame every 4 control steps = one latent frame per 4 actions
+    cameras: tuple[str, ...] = observation.CAMERAS  # defaults: dimwam/observation.py, the one source
+    image_size: int = observation.IMAGE_SIZE
+    frame_stride: int = observation.FRAME_STRIDE  # one rendered frame every 4 control steps = 4 actions
     control_freq: int = 20  # Hz, the paper's control rate
     kp: float = 150.0  # joint-position gain; 150 tracked scripted demos with 0.03-0.09 rad lag (notes)
     fast_render: bool = True  # no reflections / multisampling: ~2.8x cheaper renders (DESIGN.md §3)
@@ -228,6 +229,11 @@ class MemoryTaskEnv(ManipulationEnv):
         task = object.__new__(cls)
         task.variant = task.sample_variant(np.random.default_rng(int(seed)))
         return task.memory_value()
+
+    def min_gap_steps(self) -> int:
+        """`min_gap_steps` for this task's category at this env's frame stride: the control steps the expert must
+        leave between the end of the evidence and the decision so that the evidence is out of the model's window."""
+        return min_gap_steps(frame_stride=self.config.frame_stride, tmc=self.tmc)
 
     def memory_info(self) -> dict:
         """Memory variable value, chance (1 / n_choices), evidence interval [0, end) and the step of the first
@@ -440,12 +446,13 @@ class MemoryTaskEnv(ManipulationEnv):
 PRESS_DEPTH = 0.022
 RELEASE_HEIGHT = 0.05
 
-DEFAULT_WINDOW = 30  # frames in the model's local window (DESIGN.md §5: window 30)
+DEFAULT_WINDOW = observation.WINDOW  # frames in the model's local window
 GAP_MARGIN = 8  # steps beyond the window, so that jitter in stage timing never brings the evidence back
-TMC_STRIDE = {"M(1)": 1, "M(n)": 2}  # the paper's input-frame subsampling per task-memory category (Sec. IV)
+TMC_STRIDE = observation.TMC_STRIDE  # the paper's input-frame subsampling per task-memory category (Sec. IV)
 
 
-def min_gap_steps(window: int = DEFAULT_WINDOW, frame_stride: int = 4, tmc: str = "M(1)") -> int:
+def min_gap_steps(window: int = DEFAULT_WINDOW, frame_stride: int = observation.FRAME_STRIDE,
+                  tmc: str = "M(1)") -> int:
     """Control steps that must separate the end of the evidence from the decision point: the local window as the
     model sees it (window frames, one every frame_stride x TMC_STRIDE[tmc] control steps) plus a margin. An M(n)
     task is trained at stride 2, so its window spans twice the control steps of an M(1) task's."""

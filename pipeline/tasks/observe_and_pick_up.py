@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.tasks import expert as ex
-from pipeline.tasks.base import TABLE_TOP_Z, MemoryTaskEnv, Outcome, min_gap_steps
+from pipeline.tasks.base import TABLE_TOP_Z, MemoryTaskEnv, Outcome
 
 COLOURS = {"red": (0.85, 0.15, 0.1, 1), "green": (0.15, 0.7, 0.2, 1), "blue": (0.15, 0.3, 0.85, 1)}
 COLOUR_NAMES = tuple(COLOURS)
@@ -107,7 +107,7 @@ class ObserveAndPickUp(MemoryTaskEnv):
         yield from ex.move(c, READY, 0.0)
         # The decision (which candidate) must come after the target has left the local window (DESIGN.md §3):
         # wait at the ready pose until it has.
-        yield from ex.hold(c, max(0, min_gap_steps(tmc=self.tmc) - (self.step_count - CUE_STEPS)))
+        yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - CUE_STEPS)))
         self.events.append((self.step_count, "decision"))
         name = f"cand{self.variant['target_slot']}"
         yield from ex.pick(c, self.body_pos(name)[:2], HALF, ex.block_yaw(self.body_quat_xyzw(name)))

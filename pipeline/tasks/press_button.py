@@ -4,7 +4,7 @@ and presses look alike: the robot must remember the count and how many presses i
 from __future__ import annotations
 
 from pipeline.tasks import expert as ex
-from pipeline.tasks.base import MemoryTaskEnv, Outcome, min_gap_steps
+from pipeline.tasks.base import MemoryTaskEnv, Outcome
 
 LAMPS = ((0.22, -0.07), (0.22, 0.0), (0.22, 0.07))
 LAMP_ON, LAMP_OFF = (1.0, 0.85, 0.1, 1), (0.2, 0.2, 0.2, 1)
@@ -79,7 +79,7 @@ class PressButton(MemoryTaskEnv):
             if k == 0:
                 # The first decision (press again or confirm) must come after the count has left the local
                 # window (DESIGN.md §3): hover above the red button until it has.
-                yield from ex.hold(c, max(0, min_gap_steps(tmc=self.tmc) - (self.step_count - CUE_STEPS)))
+                yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - CUE_STEPS)))
                 self.events.append((self.step_count, "decision"))
         yield from ex.press(c, green)
         yield from ex.home(c, self)

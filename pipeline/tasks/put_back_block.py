@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.tasks import expert as ex
-from pipeline.tasks.base import MemoryTaskEnv, Outcome, TABLE_TOP_Z, min_gap_steps
+from pipeline.tasks.base import MemoryTaskEnv, Outcome, TABLE_TOP_Z
 
 MATS = ((-0.10, -0.16), (0.10, -0.16), (-0.10, 0.16), (0.10, 0.16))
 CENTRE = (0.0, 0.0)
@@ -74,7 +74,7 @@ class PutBackBlock(MemoryTaskEnv):
         yield from ex.pick(c, block[:2], HALF, 0.0)
         # The decision (which mat) must come after the evidence has left the local window (DESIGN.md §3):
         # hold the block above the centre until it has, so that every episode tests memory.
-        yield from ex.hold(c, max(0, min_gap_steps(tmc=self.tmc) - (self.step_count - self.stage_steps[0])))
+        yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - self.stage_steps[0])))
         self.events.append((self.step_count, "decision"))
         yield from ex.place(c, MATS[self.variant["start_mat"]], HALF, surface=0.004)
         yield from ex.home(c, self)

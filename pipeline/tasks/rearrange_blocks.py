@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.tasks import expert as ex
-from pipeline.tasks.base import MemoryTaskEnv, Outcome, min_gap_steps
+from pipeline.tasks.base import MemoryTaskEnv, Outcome
 
 MATS = ((0.06, -0.15), (0.06, 0.15))
 MIDDLE = (0.06, 0.0)
@@ -108,7 +108,7 @@ class RearrangeBlocks(MemoryTaskEnv):
         yield from ex.gripper(c, ex.GRIPPER_OPEN)
         # The decision (which mat) must come after the evidence has left the local window (DESIGN.md §3):
         # hover above the button until it has.
-        yield from ex.hold(c, max(0, min_gap_steps(tmc=self.tmc) - (self.step_count - self.over_button)))
+        yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - self.over_button)))
         self.events.append((self.step_count, "decision"))
         first = self.body_pos("first")
         yield from ex.pick(c, first[:2], HALF, ex.block_yaw(self.body_quat_xyzw("first")))

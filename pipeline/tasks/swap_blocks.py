@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.tasks import expert as ex
-from pipeline.tasks.base import MemoryTaskEnv, Outcome, min_gap_steps
+from pipeline.tasks.base import MemoryTaskEnv, Outcome
 
 PADS = ((0.06, -0.15), (0.06, 0.0), (0.06, 0.15))
 BUTTON = (-0.15, 0.0)
@@ -164,7 +164,7 @@ class SwapBlocks(MemoryTaskEnv):
         yield from self._move(c, 2, "red", v["blue_pad"])
         # The decision must come after the evidence has left the local window (DESIGN.md §3): the pause is long
         # enough for that (the hold would only stretch it if a move were unusually quick; not seen in 100 seeds).
-        yield from ex.hold(c, max(PAUSE, min_gap_steps(tmc=self.tmc) - (self.step_count - self.last_move_over)))
+        yield from ex.hold(c, max(PAUSE, self.min_gap_steps() - (self.step_count - self.last_move_over)))
         self.events.append((self.step_count, "decision"))
         top, _ = self.button_zone("button")
         yield from ex.press(c, top)
