@@ -190,7 +190,8 @@ class DataConfig:
 # fields a Preset derives from others, never set on their own: field -> its source
 DERIVED = {"encoder.image_size": "data.image_size", "model.backbone.cameras": "data.cameras",
            "model.backbone.latent_channels": "encoder.latent_channels",
-           "model.backbone.latent_size": "data.image_size and encoder.widths"}
+           "model.backbone.latent_size": "data.image_size and encoder.widths",
+           "variant": "model.memory and model.progress_head (dimwam train --memory, --no-progress-head)"}
 
 
 @dataclass(frozen=True)
@@ -200,7 +201,9 @@ class Preset:
     model: ModelConfig
     train: TrainConfig
     data: DataConfig
-    variant: str | None = None  # which of VARIANTS this is; None = the preset's own DiM-WAM memory
+    # which of VARIANTS the model is, derived from its memory shape and progress head ("bc": the BC reference;
+    # None: a memory of none of their shapes, e.g. the debug preset's 2 x 4); recorded in every checkpoint
+    variant: str | None = None
 
     def __post_init__(self):
         """Derive the shape fields (DERIVED) from the data and encoder configs: one source for each."""
@@ -212,6 +215,7 @@ class Preset:
             b = replace(b, **shape)
         object.__setattr__(self, "encoder", e)  # frozen: derived once, here
         object.__setattr__(self, "model", replace(self.model, backbone=b))
+        object.__setattr__(self, "variant", "bc" if self.model.bc is not None else variant_of(self.model))
 
     def for_task(self, tmc: str) -> "Preset":
         """The preset with the paper's stride for a task category: J = frame_stride x stride actions per segment."""
@@ -230,6 +234,13 @@ VARIANTS = {  # name -> (memory shape, progress head)
     "8x12": ("8x12", True),
     "8x12-noprog": ("8x12", False),
 }
+
+
+def variant_of(model: ModelConfig) -> str | None:
+    """The name in VARIANTS of this model's memory shape and progress head, None if it is none of them."""
+    mem = model.memory
+    shape = "none" if mem is None else f"{mem.banks}x{mem.slots}"
+    return next((v for v, s in VARIANTS.items() if s == (shape, model.progress_head)), None)
 
 
 def _lookup(table, name, what):
@@ -273,12 +284,12 @@ def with_model(preset: Preset, model: str) -> Preset:
     window = m.backbone.window
     bc = BCConfig(window=window, frame_every=min(3, window))
     train = replace(preset.train, **BC_TRAIN.get(preset.name, BC_TRAIN["default"]))
-    return replace(preset, model=replace(m, memory=None, progress_head=False, bc=bc), train=train, variant="bc")
+    return replace(preset, model=replace(m, memory=None, progress_head=False, bc=bc), train=train)
 
 
 def with_variant(preset: Preset, variant: str) -> Preset:
     shape, prog = _lookup(VARIANTS, variant, "variant")
-    return replace(with_memory(preset, shape, prog), variant=variant)
+    return with_memory(preset, shape, prog)  # its variant is derived: `variant`
 
 
 # -----------------------------------------------------------------------------

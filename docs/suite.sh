@@ -29,11 +29,10 @@ EPISODES=${EPISODES:-50}; CKPT=${CKPT:-data/ckpt}; OUT=${OUT:-data/eval/suite}; 
 LOGS=${LOGS:-data/logs}; DATA=${DATA:-data}; SET=${SET:-}; REPLAY_ARGS=${REPLAY_ARGS:-}; PRESET=${PRESET:-default}
 MODELS=${MODELS:-lingbot-va dimwam}; JOBS=${JOBS:-2}
 tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(put_back_block swap_blocks rearrange_blocks observe_and_pick_up press_button)
-sets=(--preset "$PRESET"); for s in $SET; do sets+=(--set "$s"); done
-model_args() {  # the `dimwam train` options that make each model
+sets=(); for s in $SET; do sets+=(--set "$s"); done
+model_args() {  # the `dimwam train` options that make each model: the preset's own memory, or one of its variants
   case $1 in
-    lingbot-va) echo "--memory none" ;; dimwam) echo "" ;; 1x32|4x8) echo "--memory $1" ;;
-    8x12-noprog) echo "--no-progress-head" ;;
+    dimwam) echo "--preset $PRESET" ;; lingbot-va|1x32|4x8|8x12-noprog) echo "--preset $PRESET/$1" ;;
     *) echo "docs/suite.sh: unknown model '$1' in MODELS (lingbot-va dimwam 1x32 4x8 8x12-noprog)" >&2; exit 2 ;;
   esac
 }

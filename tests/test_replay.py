@@ -558,7 +558,7 @@ def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert (tmp_path / "eval" / "rollouts.jsonl").read_text() == logged
     log = log.read_text()
-    assert log.count("== ") == 2 and "--memory none" in log  # a rerun appends to the logs, the first run's kept
+    assert log.count("== ") == 2 and "--preset debug/lingbot-va" in log  # a rerun appends to the logs, the first run's kept
     assert [x[:3] for x in log.splitlines() if "== " in x] == ["== "] * 2  # each header on a line of its own
 
 

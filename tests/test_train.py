@@ -76,8 +76,10 @@ def test_train_baseline_and_dimwam_write_checkpoints(encoded, tmp_path):
         assert all(r["loss_total"] > 0 and r["segments_per_s"] > 0 for r in rows)
         if memory == "none":  # the LingBot-VA baseline: same code, no memory, no auxiliary terms
             assert cfg["preset"]["model"]["memory"] is None and "loss_div" not in rows[0]
+            assert cfg["preset"]["variant"] == "lingbot-va"  # the checkpoint says which model it is
         else:
             assert cfg["preset"]["model"]["memory"] is not None and "loss_prog" in rows[0]
+            assert cfg["preset"]["variant"] is None  # the debug preset's 2 x 4 memory is none of VARIANTS
 
 
 def test_resume_continues_exactly(encoded, tmp_path):

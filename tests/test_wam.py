@@ -566,6 +566,7 @@ def test_override_sets_nested_fields_with_their_types_and_checks():
     for bad, needle in [("model.backbone.pach=2", "did you mean 'patch'"), ("train.lr=fast", "expected a float"),
                         ("train.steps=0", "steps must be >= 1"), ("model=1", "whole config"), ("oops", "PATH=VALUE"),
                         ("model.backbone.cameras=1", "follows data.cameras"),  # derived, not set on its own
+                        ("variant=\"4x8\"", "follows model.memory"),
                         ("data.image_size=36", "must be divisible"),  # the encoder's check, on the derived size
                         ("model.progress_head=1", "expected a bool"),
                         ("model.objective.action_history_dropout=1.5", "must be in"),
@@ -575,3 +576,12 @@ def test_override_sets_nested_fields_with_their_types_and_checks():
             override(get_preset("default"), [bad])
     with pytest.raises(PresetError, match="no memory"):
         override(get_preset("default/lingbot-va"), ["model.memory.banks=4"])
+
+
+def test_the_variant_is_derived_from_the_memory_and_the_progress_head():
+    from dimwam.config import VARIANTS, with_memory, with_model
+
+    d = get_preset("default")
+    assert d.variant == "8x12" and with_model(d, "bc").variant == "bc" and get_preset("debug").variant is None
+    for name, (shape, prog) in VARIANTS.items():
+        assert get_preset(f"default/{name}").variant == name == with_memory(d, shape, prog).variant
