@@ -1,11 +1,10 @@
-"""Contract tests for dimwam/backbone.py and dimwam/flow.py: the block mask rule by rule, shapes, RoPE, flow maths."""
+"""Contract tests for dimwam/backbone.py, dimwam/masks.py and dimwam/flow.py: the block mask rule by rule, shapes, RoPE, flow maths."""
 
 import pytest
 import torch
 
-from dimwam.backbone import (
-    Backbone, BackboneConfig, apply_rope, block_mask, cat_tokens, memory_mask, tokenize_instruction,
-)
+from dimwam.backbone import Backbone, BackboneConfig, apply_rope, tokenize_instruction
+from dimwam.masks import block_mask, cat_tokens, memory_mask
 from dimwam.flow import FlowConfig, add_noise, euler_sample, sample_sigma, shift_sigma, sigma_schedule, velocity_target
 
 
@@ -111,7 +110,7 @@ def test_memory_is_visible_only_to_noisy_tokens_of_its_segment():
 
 
 def test_partition_regroups_the_dense_mask_and_refuses_masks_it_cannot_split():
-    from dimwam.backbone import Tokens, partition
+    from dimwam.masks import Tokens, partition
 
     seg, action, noisy = _sequence()
     L = seg.numel()
