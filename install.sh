@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # One-command set-up for dimwam on a fresh Debian/Ubuntu machine (README "Set up").
-# - EGL/OSMesa libraries for headless MuJoCo rendering (DESIGN.md §3), when run as root or with sudo;
+# - EGL/OSMesa libraries for headless MuJoCo rendering (docs/design.md, "Tasks"), when run as root or with sudo;
 # - the CPU build of PyTorch unless a torch is already installed (GPU users install their own first);
 # - dimwam with its test extras;
-# - opencv-python-headless last: robosuite pulls opencv-python, and both install `cv2` (DESIGN.md §3).
+# - opencv-python-headless last: robosuite pulls opencv-python, and both install `cv2` (docs/design.md, "Tasks").
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}

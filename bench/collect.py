@@ -1,7 +1,7 @@
 """Benchmark of demonstration collection (`dimwam collect`, issue 2).
 
-Rendering dominates the cost of a demonstration (DESIGN.md §3: ~6 ms per physics step, ~110 ms with two
-128 px cameras at robosuite's default quality). Collection therefore renders only the frames the model uses
+Rendering dominates the cost of a demonstration (~6 ms per physics step, ~110 ms with two 128 px cameras at
+robosuite's default quality; docs/design.md, "Tasks"). Collection therefore renders only the frames the model uses
 (one every `frame_stride` = 4 control steps; joints and actions are still logged every step), switches off
 reflections and multisampling, and runs one simulator per core. Measured in one run, on the same task, cameras
 and image size:

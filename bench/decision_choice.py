@@ -26,7 +26,7 @@ the memory variable, the mean demonstrated motion at the decision. Two measures,
   reference's own distance (0: no difference; 1: as far apart as the demonstrations), with the same interval.
   Read the AUC beside it: every episode is predicted with the same noise draws, so where the episodes differ
   only by what lies outside the window, a minute difference in the predictions (information reaching past the
-  window through the KV cache, docs/design.md) ranks them perfectly.
+  window through the KV cache; docs/design.md, "Model") ranks them perfectly.
 Where two values send the expert the same way at the decision, score them as one answer with --same (repeatable):
 press_button's decision (after the first press: confirm on green, or press red again) splits count 1 from
 counts 2 and 3, so `--same 2,3` (one answer, named 2).

@@ -1,4 +1,5 @@
-"""The shared video-action transformer: a small LingBot-VA (DESIGN.md §5; Robbyant/lingbot-va, wan_va/modules/model.py).
+"""The shared video-action transformer: a small LingBot-VA (docs/design.md, "Model";
+Robbyant/lingbot-va, wan_va/modules/model.py).
 
 One stack of transformer blocks processes video-latent patch tokens and action tokens together. Each modality
 has its own input embedder, its own timestep embedder (adaLN conditioning) and its own output head; the blocks
@@ -49,7 +50,7 @@ from dimwam.masks import Layout, Tokens
 
 @dataclass(frozen=True)
 class BackboneConfig:
-    d_model: int = 128  # D; small enough for 2 CPU cores (DESIGN.md §5 "scale measured here")
+    d_model: int = 128  # D; small enough for 2 CPU cores (docs/design.md, "Scale")
     layers: int = 4  # transformer blocks
     heads: int = 4  # attention heads; head dim D/H = 32 splits into RoPE axes 12/10/10
     ffn_mult: int = 4  # MLP hidden width as a multiple of D, the transformer convention
@@ -57,7 +58,7 @@ class BackboneConfig:
     latent_size: int = 8  # h = w of one camera's latent: 64 px / 8
     cameras: int = len(observation.CAMERAS)  # V; in a preset, len(data.cameras) (dimwam.config.Preset)
     patch: int = 4  # p: 4x4 latent patches, 4 tokens per camera at 64 px; LingBot-VA's 2x2 costs 2x per segment here
-    action_dim: int = 8  # A: 7 absolute joint positions + gripper (DESIGN.md §3)
+    action_dim: int = 8  # A: 7 absolute joint positions + gripper (docs/design.md, "Tasks")
     actions_per_segment: int = 4  # J: 4 actions per latent frame, as LingBot-VA
     window: int = observation.WINDOW  # W: segments of local context a token can see, its own included (paper: 30)
     text_vocab: int = 1024  # hashed word vocabulary of the instruction embedding

@@ -1,4 +1,5 @@
-"""Configurations of the world action model and its training, and the named presets (DESIGN.md §5, §7).
+"""Configurations of the world action model and its training, and the named presets
+(docs/design.md, "Model" and "Scale").
 
 Every knob is a field of a frozen dataclass with a one-line reason for its default; module-level configs live
 beside their code (EncoderConfig in encoder.py, BackboneConfig in backbone.py, FlowConfig in flow.py,
@@ -8,8 +9,8 @@ MemoryConfig in memory.py) and are composed here. Presets are Python values look
     default  one task's 50 demonstrations trained in <= 30 min on 2 CPU cores (timings in the docstring below)
     paper    the paper's settings (Sec. IV implementation details), for a GPU
 
-Variants are configurations of the same code (DESIGN.md §5): `lingbot-va` (no memory), `1x32`, `4x8`, `8x12`
-(the paper's DiM-WAM) and `8x12-noprog` (no progress head). `get_preset("default/4x8")` or
+Variants are configurations of the same code (docs/design.md, "Model"): `lingbot-va` (no memory), `1x32`, `4x8`,
+`8x12` (the paper's DiM-WAM) and `8x12-noprog` (no progress head). `get_preset("default/4x8")` or
 `get_preset("default", variant="4x8")`; a typo gets a "did you mean".
 
 Sizing of `default` (bench/train.py, torch 2.13 CPU, 1 thread, 100-frame episodes, CPU-seconds so that the
@@ -48,12 +49,14 @@ class PresetError(_PresetError, ValueError):
 class ObjectiveConfig:
     """What `WorldActionModel.loss` computes (eq:complete_objective) and the training-time augmentations."""
 
-    # weight of L_video (eq:complete_objective: 1); 0 with skip_video_prob = 1 trains the actions alone, a rung of
-    # issue 22's ladder (docs/results.md), not in the paper
+    # weight of L_video (eq:complete_objective: 1); 0 trains the actions alone, a rung of issue 22's ladder
+    # (docs/results.md), not in the paper: the noisy video tokens are then left out (they affect only L_video, so
+    # the actions are the same at 2/3 of the tokens) and the video term reads 0
     lambda_video: float = 1.0
     lambda_div: float = 1e-3  # weight of L_div (Sec. IV: lambda_div = 1e-3)
     lambda_prog: float = 1e-2  # weight of L_prog (Sec. IV: lambda_prog = 1e-2)
-    noisy_history_p: float = 0.5  # probability a sample's clean video history is re-noised (LingBot-VA, DESIGN §5)
+    # probability a sample's clean video history is re-noised (LingBot-VA; docs/design.md, "Model")
+    noisy_history_p: float = 0.5
     kv_dropout: float = 0.3  # clean history tokens dropped from the attention context in training (Sec. IV)
     truncation: int = 4  # memory writes a loss backpropagates into: four-segment truncated BPTT (Sec. IV)
     segments: int = 30  # S: segments per training window, one transformer pass; = the window, so training sees
@@ -61,7 +64,7 @@ class ObjectiveConfig:
     skip_video_prob: float = 0.0  # noisy actions trained without their segment's video (Fast-WAM); 0 = LingBot-VA
     # probability a training window hides its executed-action history (the clean action tokens) from every other
     # token but the latest executed action: against the "copycat" policy that continues its own motion and ignores
-    # the cameras (docs/design.md); 0 = LingBot-VA, not in the paper
+    # the cameras (docs/design.md, "Model"); 0 = LingBot-VA, not in the paper
     action_history_dropout: float = 0.0
     # executed actions a hidden history still shows: the latest `history_actions` of the previous segment (1: the
     # commanded position only, as trained so far; actions_per_segment: the latest executed chunk, i.e. the motion
@@ -224,7 +227,7 @@ class Preset:
 
 
 # -----------------------------------------------------------------------------
-# variants: baselines and ablations as configurations (DESIGN.md §5, paper Table IV)
+# variants: baselines and ablations as configurations (docs/design.md, "Model"; paper Table IV)
 
 MEMORY_SHAPES = {"none": None, "1x32": (1, 32), "4x8": (4, 8), "8x12": (8, 12)}  # banks x slots
 VARIANTS = {  # name -> (memory shape, progress head)

@@ -1,4 +1,4 @@
-"""The frozen image autoencoder that turns camera frames into visual latents (DESIGN.md §5).
+"""The frozen image autoencoder that turns camera frames into visual latents (docs/design.md, "Model").
 
 LingBot-VA encodes frames with the pretrained Wan2.2 VAE; nothing pretrained can be downloaded here, so a small
 convolutional autoencoder is fitted on the dataset's own frames (`fit`, called by `dimwam encode`) and then

@@ -1,4 +1,5 @@
-"""Flow matching for video latents and actions (DESIGN.md §5, LingBot-VA's FlowMatchScheduler).
+"""Flow matching for video latents and actions (docs/design.md, "Model"; LingBot-VA's
+FlowMatchScheduler).
 
 A clean sample x and Gaussian noise e are mixed as x_s = (1 - s) x + s e with noise level s in [0, 1]; the
 network predicts the velocity v = e - x, and sampling integrates dx/ds = v from s = 1 (pure noise) to s = 0
@@ -32,7 +33,7 @@ PREDICTIONS = ("velocity", "sample")
 
 @dataclass(frozen=True)
 class FlowConfig:
-    shift_video: float = 5.0  # LingBot-VA's snr_shift for video latents (DESIGN.md §5)
+    shift_video: float = 5.0  # LingBot-VA's snr_shift for video latents (docs/design.md, "Model")
     shift_action: float = 1.0  # LingBot-VA's action_snr_shift: actions are denoised on an unshifted schedule
     steps_video: int = 10  # Euler steps per predicted latent frame at inference; a CPU-friendly default
     steps_action: int = 10  # Euler steps per action chunk at inference

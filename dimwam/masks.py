@@ -19,7 +19,8 @@ def block_mask(q_segment, q_action, q_noisy, k_segment, k_action, k_noisy, windo
     """Which keys each query may attend to, from token metadata. All inputs (L,) -> (Lq, Lk) bool.
 
     segment: long segment index; action: bool, True for action tokens (block 2k+1), False for video (block 2k);
-    noisy: bool, True for tokens being denoised. Rules (DESIGN.md §5): clean -> clean blocks with id <= own;
+    noisy: bool, True for tokens being denoised. Rules (docs/design.md, "Model"):
+    clean -> clean blocks with id <= own;
     noisy -> clean blocks with id < own; noisy -> noisy tokens of the own block only; clean never sees noisy;
     and only keys of the last `window` segments, the query's own included.
     """

@@ -8,7 +8,7 @@ import it.
 """
 
 CAMERAS = ("head", "front")  # no wrist view: it leaks the answer (paper Table I)
-IMAGE_SIZE = 64  # px, square; 64 px suffices for the motions (docs/design.md, "Scale measured here")
+IMAGE_SIZE = 64  # px, square; 64 px suffices for the motions (docs/design.md, "Scale")
 FRAME_STRIDE = 4  # control steps per rendered frame: one latent frame per 4 actions (LingBot-VA's J = 4)
 WINDOW = 30  # frames of the model's local context (paper: 30); the tasks' evidence gaps are built around it
 # input-frame subsampling per task-memory category (paper Sec. IV: M(1) tasks at stride 1, M(n) tasks at 2)

@@ -1,4 +1,5 @@
-"""The world action model: a LingBot-VA backbone with optional DHEM memory (paper Sec. III, DESIGN.md §5).
+"""The world action model: a LingBot-VA backbone with optional DHEM memory (paper Sec. III,
+docs/design.md, "Model").
 
 `WorldActionModel.loss` is the teacher-forced training objective (eq:complete_objective) over windows of
 episodes; `WorldActionModel.stream` returns a `StreamingPolicy` (dimwam/stream.py) for closed-loop use
@@ -11,7 +12,8 @@ segment 0's action chunk is a zero "cold start" chunk (as LingBot-VA's first chu
 segment i the model has observed frames 0..i-1 and executed actions up to J(i-1) - 1; it imagines frame i, writes
 the imagined frame into its cache as clean tokens, and denoises the next J actions J(i-1) .. J i - 1 (the ones that
 lead from the last real frame to the imagined one) while seeing it; so the noisy actions of segment k see the
-clean video of segment k, the model's own prediction at inference and the real frame in training (DESIGN §5).
+clean video of segment k, the model's own prediction at inference and the real frame in training
+(docs/design.md, "Model").
 Memory M_i holds the writes of the real frames 0..i-1, i.e. everything observed; its readout conditions the noisy
 video and action tokens of segment i at RoPE coordinate pi_cur = i.
 
@@ -19,7 +21,7 @@ Shape key: B batch, F frames of an episode prefix, S segments of a training wind
 h x w latent size, J actions per segment, A action dim, Ta control steps, Lv video tokens per frame, D width,
 K banks, N slots, M = N K memory tokens, T instruction tokens, H heads, E head dim, P progress bins.
 
-Design choices (where the paper and DESIGN.md are silent):
+Design choices (where the paper is silent; docs/design.md, "Model", lists the deviations):
 - Event features X_i (eq:bank_conditioned_extraction) are the backbone's patch embeddings of the real latent
   frame i plus a learned embedding of the patch position: cheap enough to recompute from frame 0 of every episode
   at every training step (the transformer's hidden states would need the whole episode history), and the position
@@ -248,7 +250,7 @@ class WorldActionModel(ActionBounds):
         """One transformer pass over [noisy video | clean video | noisy action | clean action] of S segments.
 
         frame (B, S) long: consecutive absolute segment indices (RoPE frame coordinates and pi_cur);
-        noisy_video, clean_video (B, S, V, C, h, w); sigma_video, clean_sigma (B, S) adaLN noise levels;
+        noisy_video, clean_video (B, S, V, C, h, w), noisy_video None for no noisy video tokens; sigma_video, clean_sigma (B, S) adaLN noise levels;
         noisy_action, clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
         memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
         [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or
@@ -256,22 +258,25 @@ class WorldActionModel(ActionBounds):
         or None: in these rows the clean action tokens are hidden but for each segment's latest executed action
         (action-history dropout, `hide_history`); dense: use the dense
         mask (the reference) instead of its exact `partition` (the fast path; tests check they agree).
-        Returns the velocity predictions of the noisy tokens: video (B, S, V, C, h, w), actions (B, S, J, A).
+        Returns the predictions of the noisy tokens: video (B, S, V, C, h, w) or None, actions (B, S, J, A).
         """
         bb, c = self.backbone, self.cfg.backbone
         B, S = frame.shape
         seg = torch.arange(S, device=frame.device)  # window-relative segment ids for the mask
         f = frame.float()
-        tok = cat_tokens([bb.video_tokens(noisy_video, sigma_video, f, seg, True),
-                          bb.video_tokens(clean_video, clean_sigma, f, seg, False),
-                          bb.action_tokens(noisy_action, sigma_action, f, seg, True),
-                          bb.action_tokens(clean_action, torch.zeros_like(sigma_action), f, seg, False)])
         nv, na = S * c.tokens_per_frame, S * c.actions_per_segment
+        # noisy_video None: no noisy video tokens (nothing but their own outputs sees them: the noisy actions are
+        # another block), the exact action predictions at two thirds of the tokens; the video output is None
+        o = nv if noisy_video is not None else 0  # where the clean video starts
+        tok = cat_tokens(([bb.video_tokens(noisy_video, sigma_video, f, seg, True)] if o else [])
+                         + [bb.video_tokens(clean_video, clean_sigma, f, seg, False),
+                            bb.action_tokens(noisy_action, sigma_action, f, seg, True),
+                            bb.action_tokens(clean_action, torch.zeros_like(sigma_action), f, seg, False)])
         mask = block_mask(tok.segment, tok.action, tok.noisy, tok.segment, tok.action, tok.noisy, c.window)[None]
         if clean_keep is not None:  # clean-KV dropout, history only
             keep = torch.ones(B, tok.x.shape[1], dtype=torch.bool, device=f.device)
-            keep[:, nv:2 * nv] = clean_keep[:, :nv]
-            keep[:, 2 * nv + na:] = clean_keep[:, nv:]
+            keep[:, o:o + nv] = clean_keep[:, :nv]
+            keep[:, o + nv + na:] = clean_keep[:, nv:]
             later = tok.segment[:, None] > tok.segment[None, :]  # (L, L)
             mask = mask & ~(later[None] & ~keep[:, None, :])
         if hide_video is not None:  # noisy actions of these segments without their own clean video
@@ -296,7 +301,7 @@ class WorldActionModel(ActionBounds):
         else:  # the same attention, re-partitioned to skip the keys the mask hides (backbone.partition)
             mask = partition(tok, mask, mmask, S)
         hidden, _ = bb(tok, mask, text, text_mask, memory=mem)
-        return bb.video_head(hidden[:, :nv]), bb.action_head(hidden[:, 2 * nv:2 * nv + na])
+        return (bb.video_head(hidden[:, :nv]) if o else None), bb.action_head(hidden[:, o + nv:o + nv + na])
 
     def encode_instruction(self, instruction, batch: int):
         """str or list of B str -> text (B, T, D), mask (B, T)."""
@@ -361,12 +366,16 @@ class WorldActionModel(ActionBounds):
         mem = None
         if self.dhem is not None:  # memory from the episode's first frame, up to the window's last segment
             mem = self.memory_readouts(self.event_features(lat[:, :max(1, int(idx.max()))]), idx)
-        vv, va = self.denoise_window(idx, add_noise(z, ev, sv), sv, clean_video, cs, add_noise(a, ea, sa), sa, a,
-                                     text, text_mask, mem, keep, hide, no_history)
+        video = obj.lambda_video > 0  # else the noisy video tokens are left out: they affect only L_video
+        vv, va = self.denoise_window(idx, add_noise(z, ev, sv) if video else None, sv, clean_video, cs,
+                                     add_noise(a, ea, sa), sa, a, text, text_mask, mem, keep, hide, no_history)
 
         n_seg = seg_valid.sum().clamp_min(1)
-        l_video = ((vv - velocity_target(z, ev)) ** 2).flatten(2).mean(-1)  # (B, S) per-frame MSE on the velocity
-        l_video = (l_video * seg_valid).sum() / n_seg
+        if video:
+            l_video = ((vv - velocity_target(z, ev)) ** 2).flatten(2).mean(-1)  # (B, S) per-frame MSE, velocity
+            l_video = (l_video * seg_valid).sum() / n_seg
+        else:
+            l_video = z.new_zeros(())
         # the action head's output is the velocity e - x, or (flow.action_prediction "sample") the clean chunk x
         a_target = a if fl.action_prediction == "sample" else velocity_target(a, ea)
         l_action = ((va - a_target) ** 2).mean(-1) * a_valid  # (B, S, J) masked

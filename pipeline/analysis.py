@@ -1,4 +1,5 @@
-"""Figures of a replay run (`dimwam analyze`, DESIGN.md §6; paper Sec. IV "Cross-Bank Behavior Analysis").
+"""Figures of a replay run (`dimwam analyze`; docs/design.md, "Evaluation";
+paper Sec. IV "Cross-Bank Behavior Analysis").
 
 From the rollout bags `dimwam replay` wrote (pipeline/policy.py lists their topics) and its results:
   events_<model>_<task>_<seed>.png  retained memory events over task progress, one row per bank: at every

@@ -1,7 +1,7 @@
 """Saving and loading the project's torch artifacts: the fitted encoder and training checkpoints.
 
 Every artifact is a directory holding `weights.safetensors` plus a `config.json` with the resolved config
-beside it (STYLE.md item 4), written to a temporary sibling and renamed into place, so a crash never leaves
+beside it, written to a temporary sibling and renamed into place, so a crash never leaves
 a half-written artifact under the final name.
 """
 from __future__ import annotations

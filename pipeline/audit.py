@@ -1,4 +1,5 @@
-"""The evaluation-protocol audit (paper Table I, DESIGN.md §6): is the memory evidence inside the local window?
+"""The evaluation-protocol audit (paper Table I; docs/design.md, "Evaluation"):
+is the memory evidence inside the local window?
 
 At the decision step d, a policy with a window of W frames taken every S control steps sees the steps
 (d - W·S, d]. The evidence interval [start, end) is visible there iff end > d - W·S. If it is visible, a

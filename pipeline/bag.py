@@ -1,4 +1,4 @@
-"""ROS 2 bags: the one owner of the episode bag format (DESIGN.md §4 "Bags", STYLE.md item 6).
+"""ROS 2 bags: the one owner of the episode bag format (docs/design.md, "Data").
 
 One episode is one rosbag2 directory, `<name>/metadata.yaml` + `<name>/<name>.mcap`, written with `rosbags`
 using standard ROS 2 Humble message types, so Foxglove, `ros2 bag`, `rosbags` and the `mcap` tools all read it.

@@ -1,7 +1,7 @@
 """Demonstration collection: scripted experts in parallel workers → one bag per episode + one zarr dataset.
 
-Order of writes per episode (crash safety, DESIGN.md §4): the worker writes the bag under a temporary name and
-renames it when complete; the parent then commits the episode to the store (arrays first, `episode_ends`
+Order of writes per episode (crash safety; docs/design.md, "Data"): the worker writes the bag under a temporary
+name and renames it when complete; the parent then commits the episode to the store (arrays first, `episode_ends`
 last). A seed counts as collected only once committed, so `--resume` redoes any seed whose bag exists but whose
 episode is not in the store, and never duplicates one that is.
 """

@@ -1,6 +1,7 @@
 """One episode in a task env, driven by the scripted expert or by a policy, recorded into a ROS 2 bag and into
 the arrays the zarr store holds. Collection and closed-loop evaluation share this loop, so a rollout is
-observed exactly as a demonstration was: same cameras, same frame stride, same controller (DESIGN.md §6).
+observed exactly as a demonstration was: same cameras, same frame stride, same controller
+(docs/design.md, "Evaluation").
 
 Time bases: step t is the observation *before* action t; frame k is rendered at step k * frame_stride.
 """
@@ -150,7 +151,7 @@ def _log_step(writer: BagWriter, env: MemoryTaskEnv, ts: int, p: dict, shot, act
 
 
 def replay_actions(env: MemoryTaskEnv, seed: int, actions: np.ndarray) -> EpisodeRecord:
-    """Replay recorded actions open-loop from the same seed, without cameras (DESIGN.md §3 reproducibility)."""
+    """Replay recorded actions open-loop from the same seed, without cameras (docs/design.md, "Tasks")."""
     return run_episode(env, seed, ReplayDriver(actions), render=False, max_steps=len(actions))
 
 

@@ -1,7 +1,7 @@
 """Errors the user can act on.
 
 A `DimwamError` message is one line that says what is wrong and what to do; the CLI prints it without a
-traceback and exits non-zero (STYLE.md item 9). Anything else escaping the library is a bug.
+traceback and exits non-zero. Anything else escaping the library is a bug.
 """
 
 

@@ -1,4 +1,5 @@
-"""Closed-loop evaluation of checkpoints on held-out seeds (`dimwam replay`, DESIGN.md §6, issue 6).
+"""Closed-loop evaluation of checkpoints on held-out seeds (`dimwam replay`;
+docs/design.md, "Evaluation"; issue 6).
 
 Rollouts run in the crash-isolated workers of collection (pipeline/workers.py), with the env configuration the
 checkpoint was trained on (same cameras, frame stride and controller as collection). Each finished rollout is

@@ -1,4 +1,4 @@
-"""A trained checkpoint as a closed-loop `Driver` for `run_episode` (DESIGN.md §6, issue 6).
+"""A trained checkpoint as a closed-loop `Driver` for `run_episode` (docs/design.md, "Evaluation"; issue 6).
 
 Every J control steps (J = the model's actions per segment: frame_stride × the task's input-frame stride) the
 driver encodes the newest real camera frames, writes them to the model's KV cache and memory together with the J

@@ -1,4 +1,4 @@
-"""Evaluation metrics and the results tables (DESIGN.md §6), shaped like the paper's Tables II-IV.
+"""Evaluation metrics and the results tables (docs/design.md, "Evaluation"), shaped like the paper's Tables II-IV.
 
 Per task and model: full-task success rate (SR), stage success ratio (SSR: completed stages / stages, averaged
 over rollouts) and, where the task has a discrete memory variable, choice accuracy (the memory-dependent choice

@@ -3,7 +3,7 @@
 Demonstrations draw from [0, EVAL_SEED_BASE); closed-loop evaluation from [EVAL_SEED_BASE, ...). The collector
 refuses seeds outside the training range and replay refuses seeds outside the evaluation range, so no command
 line can make them meet. Seeds are sharded by rank (RANK/WORLD_SIZE, as torchrun and Slurm arrays set them),
-so the same command runs on many machines with no code change (DESIGN.md §7).
+so the same command runs on many machines with no code change (docs/design.md, "Scale").
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The episode dataset: the one owner of the zarr v3 store format (DESIGN.md §4 "Dataset", STYLE.md item 6).
+"""The episode dataset: the one owner of the zarr v3 store format (docs/design.md, "Data").
 
 Layout (time-major, as diffusion_policy's replay buffer, with two time bases because images are rendered
 only every `frame_stride` control steps):

@@ -3,7 +3,7 @@
 Each optimiser step draws `batch_size × grad_accum` episode windows. A window is a random run of S segments of
 one episode; its row carries the episode from frame 0 up to the window's end, so `WorldActionModel.loss` writes
 memory from the episode's first segment and backpropagates through the last four writes of each segment
-(four-segment truncated BPTT, DESIGN.md §5). AdamW with linear warm-up, gradient clipping, gradient
+(four-segment truncated BPTT; docs/design.md, "Model"). AdamW with linear warm-up, gradient clipping, gradient
 accumulation.
 
 Checkpoints (`CKPT/`): `weights.safetensors` (model, incl. the action bounds as buffers), `config.json` (the

@@ -1,4 +1,4 @@
-"""Parallel episode workers that survive native crashes (DESIGN.md §4, issue 2).
+"""Parallel episode workers that survive native crashes (docs/design.md, "Data"; issue 2).
 
 The simulator can die natively (seen here once: `malloc(): unsorted double linked list corrupted` after 18
 episodes), taking everything its process held. So each worker is a separate process that runs one job at a

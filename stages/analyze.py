@@ -1,4 +1,5 @@
-"""`dimwam analyze`: the figures of a replay run (DESIGN.md §6, paper "Cross-Bank Behavior Analysis")."""
+"""`dimwam analyze`: the figures of a replay run (docs/design.md, "Evaluation";
+paper "Cross-Bank Behavior Analysis")."""
 from __future__ import annotations
 
 from pathlib import Path

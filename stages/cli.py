@@ -1,4 +1,4 @@
-"""The `dimwam` command line: one Typer app, one command per stage (DESIGN.md §1).
+"""The `dimwam` command line: one Typer app, one command per stage (docs/design.md, "Product and layout").
 
 Each stage lives in its own module under `stages/` and is registered here; the stage modules parse
 options, build library objects, drive progress bars and call into `pipeline/` and `dimwam/`.

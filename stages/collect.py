@@ -1,4 +1,5 @@
-"""`dimwam collect`: scripted demonstrations → ROS 2 bags + a zarr dataset (DESIGN.md §1, issue 2)."""
+"""`dimwam collect`: scripted demonstrations → ROS 2 bags + a zarr dataset (docs/design.md, "Product and layout";
+issue 2)."""
 from __future__ import annotations
 
 from pathlib import Path

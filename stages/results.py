@@ -1,4 +1,4 @@
-"""`dimwam results`: the tables of several replay runs merged into one (DESIGN.md §6)."""
+"""`dimwam results`: the tables of several replay runs merged into one (docs/design.md, "Evaluation")."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (DESIGN.md §3); inherited by CLI subprocesses
+# headless rendering (docs/design.md, "Tasks"); inherited by CLI subprocesses
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import shutil
 import subprocess
@@ -23,7 +24,7 @@ def run_cli(*args, env: dict | None = None, timeout: float = 600) -> subprocess.
 
 
 def assert_user_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
-    """The CLI's bad-input contract (STYLE.md item 9): non-zero exit, no traceback, and the last line on stderr
+    """The CLI's bad-input contract: non-zero exit, no traceback, and the last line on stderr
     is the only one starting with `error:`; it contains every needle. Returns that line."""
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     errors = [ln for ln in lines if ln.startswith("error:")]

@@ -15,7 +15,7 @@ CFG = BackboneConfig(d_model=32, layers=2, heads=2, ffn_mult=2, latent_channels=
                      patch=4, window=3, text_vocab=64, text_len=16, freq_dim=16)
 
 # -----------------------------------------------------------------------------
-# the block mask (DESIGN.md §5, LingBot-VA FlexAttnFunc._get_mask_mod)
+# the block mask (docs/design.md, "Model"; LingBot-VA FlexAttnFunc._get_mask_mod)
 
 S, NV, NA, W = 6, 2, 1, 3  # segments, video tokens per frame, action tokens per segment, window
 

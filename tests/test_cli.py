@@ -1,4 +1,4 @@
-"""The `dimwam` command line (STYLE.md item 9): the commands it exposes, their `--help`, and bad inputs.
+"""The `dimwam` command line: the commands it exposes, their `--help`, and bad inputs.
 
 Every bad input must give exactly one line on stderr starting with `error:`, a non-zero exit, no traceback,
 and must not touch what was already committed. All of these fail before any simulation starts, so each

@@ -1,5 +1,5 @@
-"""Contract tests for the task suite (DESIGN.md §3), run over every registered task (`TASK_NAMES`), so a task
-added to the registry is covered without touching this file:
+"""Contract tests for the task suite (docs/design.md, "Tasks"), run over every registered task (`TASK_NAMES`), so a
+task added to the registry is covered without touching this file:
 
 - the scripted expert succeeds (no cameras: the expert and the success check do not need them);
 - demonstrations are deterministic given the seed: seed 0, run in an env that ran seed 1 before, matches what

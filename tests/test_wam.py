@@ -107,17 +107,17 @@ def test_baseline_without_memory_has_only_denoising_terms():
 
 
 def test_lambda_video_weighs_the_video_term_and_zero_trains_the_actions_alone():
-    """The ladder's action-only rung (issue 22): total = lambda_video L_video + L_action; at 0 no gradient reaches
-    the video head."""
+    """The ladder's action-only rung (issue 22): total = lambda_video L_video + L_action; at 0 the noisy video is
+    left out (the term reads 0) and no gradient reaches the video head."""
     base = get_preset("debug/lingbot-va").model
     cfg = replace(base, objective=replace(base.objective, lambda_video=0.25))
     total, terms = WorldActionModel(cfg).loss(_batch(), generator=torch.Generator().manual_seed(0))
     assert torch.allclose(total.detach(), 0.25 * terms["video"] + terms["action"])
     m = WorldActionModel(replace(base, objective=replace(base.objective, lambda_video=0.0)))
     total, terms = m.loss(_batch(), generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(total.detach(), terms["action"]) and terms["video"] > 0
+    assert torch.allclose(total.detach(), terms["action"]) and terms["video"] == 0
     total.backward()
-    assert m.get_parameter("backbone.video_out.weight").grad.abs().sum() == 0
+    assert m.get_parameter("backbone.video_out.weight").grad is None  # the video head is not even run
     assert m.get_parameter("backbone.action_out.weight").grad.abs().sum() > 0
 
 
@@ -484,6 +484,37 @@ def test_partitioned_attention_equals_the_dense_mask():
         fast, ref = m.denoise_window(*args), m.denoise_window(*args, dense=True)
     for x, y in zip(fast, ref):
         assert torch.allclose(x, y, atol=1e-5), (x - y).abs().max()
+
+
+def test_the_actions_do_not_depend_on_the_noisy_video_tokens():
+    """Without noisy video (noisy_video=None, what `loss` does at lambda_video = 0) the action predictions are the
+    same, with every training-time mask edit on (clean-KV dropout, hidden video, action-history dropout), and a
+    lambda_video = 0 loss equals the action term of the full model's loss on the same draws."""
+    m = _model()
+    B, F = 2, 8
+    Z = _latents(B, F)
+    g = torch.Generator().manual_seed(6)
+    frame = torch.arange(F)[None].expand(B, F) + torch.tensor([[0], [3]])
+    a = torch.randn(B, F, 4, 8, generator=g)
+    sv, sa, cs = torch.rand(B, F, generator=g), torch.rand(B, F, generator=g), torch.rand(B, F, generator=g)
+    text, tmask = m.encode_instruction(TEXT, B)
+    mem = m.memory_readouts(m.event_features(_latents(B, F + 3, seed=1)), frame)
+    c = DEBUG.backbone
+    keep = torch.rand(B, F * (c.tokens_per_frame + c.actions_per_segment), generator=g) > 0.3
+    hide = torch.rand(B, F, generator=g) > 0.5
+    rest = (Z, cs, torch.randn_like(a), sa, a, text, tmask, mem, keep, hide, torch.tensor([True, False]))
+    with torch.no_grad():
+        vv, va = m.denoise_window(frame, torch.randn_like(Z), sv, *rest)
+        none, va0 = m.denoise_window(frame, None, sv, *rest)
+    assert vv is not None and none is None
+    assert torch.allclose(va, va0, atol=1e-5), (va - va0).abs().max()
+    batch = _batch(B, 10)
+    no_video = WorldActionModel(replace(DEBUG, objective=replace(DEBUG.objective, lambda_video=0.0)))
+    no_video.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        _, full = m.loss(batch, torch.Generator().manual_seed(1))
+        total, terms = no_video.loss(batch, torch.Generator().manual_seed(1))
+    assert terms["video"] == 0 and torch.allclose(terms["action"], full["action"], atol=1e-6)
 
 
 def test_stream_checks_its_inputs():

@@ -1,4 +1,7 @@
-"""The memory-task suite (DESIGN.md §3). `TASKS` maps each task name to its env class; `make_task` builds one."""
+"""The memory-task suite (docs/design.md, "Tasks").
+
+`TASKS` maps each task name to its env class; `make_task` builds one.
+"""
 from __future__ import annotations
 
 import difflib

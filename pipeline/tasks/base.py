@@ -1,4 +1,4 @@
-"""The shared robosuite environment of every memory task (DESIGN.md §3).
+"""The shared robosuite environment of every memory task (docs/design.md, "Tasks").
 
 A task is a small subclass of `MemoryTaskEnv` that declares its scene (blocks, mats, buttons, lamps), samples a
 variant from the episode seed, runs a stage machine, checks success, names its memory variable, and scripts an
@@ -9,7 +9,8 @@ expert from privileged state. Everything else lives here, once:
 - two fixed cameras, "head" (above and behind the robot) and "front" (facing it); no wrist view by default,
   since the paper's audit shows the wrist camera leaks the answer;
 - rendering only on demand (`render_frames()`), because the model sees one frame every `frame_stride` control
-  steps and rendering dominates the cost (DESIGN.md §3: ~6 ms per physics step vs ~110 ms with two cameras);
+  steps and rendering dominates the cost (~6 ms per physics step vs ~110 ms with two cameras;
+  docs/design.md, "Tasks");
   reflections and multisampling are switched off (2.8x cheaper renders, images otherwise alike);
 - `hard_reset=False` (0.05 s resets instead of 1.8 s) and a per-episode numpy Generator seeded by the episode
   seed, so that a seed fixes the variant, the jitter and hence the whole demonstration;
@@ -31,7 +32,7 @@ from pipeline.errors import DimwamError
 
 
 def _import_robosuite():
-    """Import robosuite with our macros: upright images (DESIGN.md §3) and a quiet console.
+    """Import robosuite with our macros: upright images (docs/design.md, "Tasks") and a quiet console.
 
     robosuite reads overrides from an optional `robosuite.macros_private` module; providing one here sets the
     macros before robosuite reads them, and silences its start-up warnings about the missing file.
@@ -74,7 +75,7 @@ class EnvConfig:
     frame_stride: int = observation.FRAME_STRIDE  # one rendered frame every 4 control steps = 4 actions
     control_freq: int = 20  # Hz, the paper's control rate
     kp: float = 150.0  # joint-position gain; 150 tracked scripted demos with 0.03-0.09 rad lag (notes)
-    fast_render: bool = True  # no reflections / multisampling: ~2.8x cheaper renders (DESIGN.md §3)
+    fast_render: bool = True  # no reflections / multisampling: ~2.8x cheaper renders (docs/design.md, "Tasks")
 
     def __post_init__(self):
         if not self.cameras:

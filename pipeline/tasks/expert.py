@@ -5,7 +5,7 @@ the primitives below (move, hold, pick, place, press). `JointExpert` converts ea
 action (7 absolute joint angles + gripper) by damped least-squares IK on a private kinematic copy of the
 robot, so the commanded trajectory is smooth and independent of the controller's tracking lag; the
 JOINT_POSITION controller then tracks it. Because the simulator is deterministic, replaying the recorded
-actions from the same seed reproduces the episode exactly (DESIGN.md §3).
+actions from the same seed reproduces the episode exactly (docs/design.md, "Tasks").
 """
 from __future__ import annotations
 

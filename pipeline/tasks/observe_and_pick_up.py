@@ -105,8 +105,8 @@ class ObserveAndPickUp(MemoryTaskEnv):
         c = ex.Cursor(self)
         yield from ex.hold(c, CUE_STEPS)  # still while the target is shown
         yield from ex.move(c, READY, 0.0)
-        # The decision (which candidate) must come after the target has left the local window (DESIGN.md §3):
-        # wait at the ready pose until it has.
+        # The decision (which candidate) must come after the target has left the local window
+        # (docs/design.md, "Tasks"): wait at the ready pose until it has.
         yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - CUE_STEPS)))
         self.events.append((self.step_count, "decision"))
         name = f"cand{self.variant['target_slot']}"

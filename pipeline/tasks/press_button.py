@@ -78,7 +78,7 @@ class PressButton(MemoryTaskEnv):
             yield from ex.press(c, red)
             if k == 0:
                 # The first decision (press again or confirm) must come after the count has left the local
-                # window (DESIGN.md §3): hover above the red button until it has.
+                # window (docs/design.md, "Tasks"): hover above the red button until it has.
                 yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - CUE_STEPS)))
                 self.events.append((self.step_count, "decision"))
         yield from ex.press(c, green)

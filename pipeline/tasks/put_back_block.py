@@ -72,8 +72,8 @@ class PutBackBlock(MemoryTaskEnv):
         block = self.body_pos("block")
         yield from ex.move(c, [block[0], block[1], TABLE_TOP_Z + ex.HOVER], 0.0)
         yield from ex.pick(c, block[:2], HALF, 0.0)
-        # The decision (which mat) must come after the evidence has left the local window (DESIGN.md §3):
-        # hold the block above the centre until it has, so that every episode tests memory.
+        # The decision (which mat) must come after the evidence has left the local window
+        # (docs/design.md, "Tasks"): hold the block above the centre until it has, so that every episode tests memory.
         yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - self.stage_steps[0])))
         self.events.append((self.step_count, "decision"))
         yield from ex.place(c, MATS[self.variant["start_mat"]], HALF, surface=0.004)

@@ -106,8 +106,8 @@ class RearrangeBlocks(MemoryTaskEnv):
         top, _ = self.button_zone("button")
         yield from ex.press(c, top)
         yield from ex.gripper(c, ex.GRIPPER_OPEN)
-        # The decision (which mat) must come after the evidence has left the local window (DESIGN.md §3):
-        # hover above the button until it has.
+        # The decision (which mat) must come after the evidence has left the local window
+        # (docs/design.md, "Tasks"): hover above the button until it has.
         yield from ex.hold(c, max(0, self.min_gap_steps() - (self.step_count - self.over_button)))
         self.events.append((self.step_count, "decision"))
         first = self.body_pos("first")

@@ -162,8 +162,9 @@ class SwapBlocks(MemoryTaskEnv):
         yield from self._move(c, 1, "blue", v["red_pad"])
         yield from ex.hold(c, PAUSE)
         yield from self._move(c, 2, "red", v["blue_pad"])
-        # The decision must come after the evidence has left the local window (DESIGN.md §3): the pause is long
-        # enough for that (the hold would only stretch it if a move were unusually quick; not seen in 100 seeds).
+        # The decision must come after the evidence has left the local window (docs/design.md, "Tasks"): the pause
+        # is long enough for that (the hold would only stretch it if a move were unusually quick; not seen in
+        # 100 seeds).
         yield from ex.hold(c, max(PAUSE, self.min_gap_steps() - (self.step_count - self.last_move_over)))
         self.events.append((self.step_count, "decision"))
         top, _ = self.button_zone("button")
