@@ -32,16 +32,11 @@ from dimwam import observation
 from dimwam.backbone import BackboneConfig
 from dimwam.bc import BCConfig
 from dimwam.encoder import EncoderConfig
+from dimwam.errors import DimwamError
 from dimwam.flow import FlowConfig
 from dimwam.memory import MemoryConfig
 
-try:  # the user-facing error type (pipeline/errors.py); the model must not need the pipeline to import
-    from pipeline.errors import DimwamError as _PresetError
-except ImportError:  # pragma: no cover - the pipeline package is absent
-    _PresetError = ValueError
-
-
-class PresetError(_PresetError, ValueError):
+class PresetError(DimwamError, ValueError):
     """An unknown preset or variant name (a DimwamError, and a ValueError for library callers)."""
 
 
@@ -411,6 +406,11 @@ def _assign(d: dict, keys, value, path: str) -> None:
         shown = list(old) if isinstance(old, tuple) else old
         raise PresetError(f"--set {path}: expected a {type(old).__name__} like {json.dumps(shown)}, got {json.dumps(value)}")
     d[key] = float(value) if isinstance(old, float) else value
+
+
+def config_to_dict(cfg) -> dict:
+    """A (nested) frozen config dataclass as plain JSON data; `config_from_dict` inverts it."""
+    return dataclasses.asdict(cfg)
 
 
 def config_from_dict(cls, d):

@@ -12,10 +12,8 @@ import shutil
 from dataclasses import asdict
 from pathlib import Path
 
-import torch
 from safetensors.torch import load_file, save_file
 
-from dimwam.config import config_from_dict  # noqa: F401  re-exported: the inverse of config_to_dict
 from pipeline.errors import DimwamError
 
 ENCODER_DIR = "encoder"
@@ -69,10 +67,5 @@ def load_encoder(path: Path):
     if model.encoder_id != meta["encoder_id"]:
         raise DimwamError(f"{path}: weights do not match the recorded encoder id; the encoder is damaged, refit it")
     return model
-
-
-def config_to_dict(cfg) -> dict:
-    """A (nested) frozen config dataclass as plain JSON data; `config_from_dict` (dimwam/config.py) inverts it."""
-    return asdict(cfg)
 
 

@@ -1,12 +1,10 @@
-"""Errors the user can act on.
+"""Errors the user can act on: `DimwamError` (dimwam/errors.py, shared with the model package) and the
+pipeline's kinds of it.
 
 A `DimwamError` message is one line that says what is wrong and what to do; the CLI prints it without a
 traceback and exits non-zero. Anything else escaping the library is a bug.
 """
-
-
-class DimwamError(Exception):
-    """A user-facing failure: one line, what is wrong and what to do."""
+from dimwam.errors import DimwamError
 
 
 class StoreError(DimwamError):

@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from pipeline.artifacts import atomic_dir, config_from_dict, config_to_dict
+from dimwam.config import config_from_dict, config_to_dict
+from pipeline.artifacts import atomic_dir
 from pipeline.dataset import Episode, action_bounds
 from pipeline.errors import DimwamError
 from pipeline.lock import LOCK_NAME, exclusive

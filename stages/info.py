@@ -40,7 +40,7 @@ def info(
         span = f"{min(seeds)}..{max(seeds)}" if seeds else "none"
         typer.echo(f"dataset   {store_path}")
         typer.echo(f"episodes  {s['episodes']}  (steps {s['steps']}, frames {s['frames']})")
-        typer.echo(f"tasks     " + ", ".join(f"{t} ×{n}" for t, n in s["tasks"].items()))
+        typer.echo("tasks     " + ", ".join(f"{t} ×{n}" for t, n in s["tasks"].items()))
         typer.echo(f"success   {rate}")
         for t, counts in s["answers"].items():
             typer.echo(f"answers   {t}: " + ", ".join(f"{v} ×{n}" for v, n in counts.items())
