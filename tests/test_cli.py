@@ -31,6 +31,19 @@ def test_app_exposes_exactly_the_documented_commands():
     assert sorted(group.commands) == sorted(COMMANDS)
 
 
+def test_packages_export_their_public_names_without_importing_torch_first():
+    """`dimwam.WorldActionModel`, `pipeline.EpisodeStore`, `stages.app`, ... resolve; importing the observation
+    settings (what the simulator workers import) loads no torch (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, dimwam.observation, dimwam, pipeline, stages; assert 'torch' not in sys.modules; "
+            "[getattr(p, n) for p in (dimwam, pipeline, stages) for n in p.__all__]; "
+            "assert dimwam.WorldActionModel.__module__ == 'dimwam.wam' and stages.app is not None")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
 def test_help_lists_every_command(cli):
     proc = cli("--help", env=WIDE)
     assert proc.returncode == 0, proc.stderr
@@ -253,3 +266,28 @@ def test_progress_bar_shows_seeds_as_written(capsys):
         progress.bar.refresh()
         shown = str(progress.bar)
     assert "seed=1000000" in shown and "1e+6" not in shown, shown
+
+
+def test_progress_in_a_log_is_lines_not_bar_frames():
+    """Written to a file that is not a terminal, the progress is one line per interval and one at the end, with no
+    carriage returns; a resumed run also says where it starts, once if it had nothing left to do."""
+    import io
+
+    from stages.progress import Progress
+
+    log = io.StringIO()
+    with Progress(3, "train", "step", file=log, every_s=0) as progress:
+        progress.plan(3)
+        for _ in range(3):
+            progress.advance(postfix={"loss": "0.1"})
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and len(lines) == 3, lines  # steps 1, 2 and the end
+    assert lines[-1].startswith("train: 100%") and "3/3" in lines[-1] and "loss=0.1" in lines[-1]
+    for todo, want in ((0, ["3/3"]), (1, ["2/3", "3/3"])):  # --resume of a finished run, of one with 1 step left
+        resumed = io.StringIO()
+        with Progress(3, "train", "step", file=resumed) as progress:
+            progress.plan(todo)
+            if todo:
+                progress.advance()
+        lines = resumed.getvalue().splitlines()
+        assert len(lines) == len(want) and all(w in x for w, x in zip(want, lines)), lines
