@@ -616,3 +616,258 @@ def test_the_variant_is_derived_from_the_memory_and_the_progress_head():
     assert d.variant == "8x12" and with_model(d, "bc").variant == "bc" and get_preset("debug").variant is None
     for name, (shape, prog) in VARIANTS.items():
         assert get_preset(f"default/{name}").variant == name == with_memory(d, shape, prog).variant
+
+
+# -----------------------------------------------------------------------------
+# training augmentations of the objective: clean-KV dropout and noisy history (issue 24)
+
+
+def _window_args(m, B=2, F=6, seed=7):
+    """Arguments of one `denoise_window` call over F segments (by name), with memory, at random noise levels."""
+    g = torch.Generator().manual_seed(seed)
+    frame = torch.arange(F)[None].expand(B, F) + torch.arange(B)[:, None]
+    return dict(frame=frame, noisy_video=torch.randn(B, F, *_latents(1, 1).shape[2:], generator=g),
+                sigma_video=torch.rand(B, F, generator=g), clean_video=_latents(B, F, seed=seed),
+                clean_sigma=torch.zeros(B, F), noisy_action=torch.randn(B, F, 4, 8, generator=g),
+                sigma_action=torch.rand(B, F, generator=g), clean_action=torch.randn(B, F, 4, 8, generator=g),
+                **dict(zip(("text", "text_mask"), m.encode_instruction(TEXT, B))),
+                memory=m.memory_readouts(m.event_features(_latents(B, F + B, seed=1)), frame))
+
+
+def _segment_keep(B, F, drop_video, drop_action, base=None):
+    """clean_keep (B, F Lv + F J) over [clean video | clean action], segment-major, with the clean video/action
+    tokens of segments drop_video[b] / drop_action[b] (lists of segments per row) set False."""
+    c = DEBUG.backbone
+    Lv, J, nv = c.tokens_per_frame, c.actions_per_segment, F * c.tokens_per_frame
+    keep = torch.ones(B, F * (Lv + J), dtype=torch.bool) if base is None else base.clone()
+    for b in range(B):
+        for k in drop_video[b]:
+            keep[b, k * Lv:(k + 1) * Lv] = False
+        for k in drop_action[b]:
+            keep[b, nv + k * J:nv + (k + 1) * J] = False
+    return keep
+
+
+def _outputs(m, args, **edit):
+    """(video, actions) of denoise_window on args with `edit` applied, by the fast path and the dense reference,
+    which must agree."""
+    kw = {**args, **edit}
+    with torch.no_grad():
+        fast, ref = m.denoise_window(**kw), m.denoise_window(**kw, dense=True)
+    for x, y in zip(fast, ref):
+        assert torch.allclose(x, y, atol=1e-5), (x - y).abs().max()
+    return fast
+
+
+def _changed(x, y, atol=1e-4):
+    return not torch.allclose(x, y, atol=atol)
+
+
+def test_clean_kv_dropout_hides_a_dropped_segment_from_every_later_segment():
+    """Clean-KV dropout (objective.kv_dropout): with all clean tokens of segment k dropped (row 0, on top of random
+    drops elsewhere), perturbing segment k's clean video changes segment k's own noisy actions (they still see
+    their clean video) but no later segment's prediction, and perturbing its clean actions changes nothing at all;
+    with nothing dropped (row 1) both perturbations reach the later segments. The fast partitioned path and the
+    dense mask agree throughout; a keep mask of all False leaves every query a key (finite outputs)."""
+    m = _model()
+    B, F, k = 2, 6, 2
+    args = _window_args(m, B, F)
+    c = DEBUG.backbone
+    random = torch.rand(B, F * (c.tokens_per_frame + c.actions_per_segment),
+                        generator=torch.Generator().manual_seed(3)) >= 0.3
+    random[1] = True  # row 1: nothing dropped
+    keep = _segment_keep(B, F, [[k], []], [[k], []], base=random)
+    base = _outputs(m, args, clean_keep=keep)
+    pv = args["clean_video"].clone()
+    pv[:, k] += torch.randn_like(pv[:, k])
+    pa = args["clean_action"].clone()
+    pa[:, k] += torch.randn_like(pa[:, k])
+    video_k = _outputs(m, args, clean_keep=keep, clean_video=pv)
+    action_k = _outputs(m, args, clean_keep=keep, clean_action=pa)
+    (bv, ba), (vv, va), (av, aa) = base, video_k, action_k
+    # row 0, segment k dropped: its clean video reaches its own noisy actions only, its clean actions nothing
+    assert torch.allclose(vv[0], bv[0], atol=1e-6)  # noisy video of k sees clean blocks < 2k; later: dropped
+    assert torch.allclose(va[0, :k], ba[0, :k], atol=1e-6) and torch.allclose(va[0, k + 1:], ba[0, k + 1:], atol=1e-6)
+    assert _changed(va[0, k], ba[0, k])  # visible inside its own segment
+    assert torch.allclose(av[0], bv[0], atol=1e-6) and torch.allclose(aa[0], ba[0], atol=1e-6)
+    # row 1, nothing dropped: every later segment sees them (directly within the window, then through the chain)
+    for s in range(k + 1, F):
+        assert _changed(vv[1, s], bv[1, s]) and _changed(va[1, s], ba[1, s]), s
+        assert _changed(av[1, s], bv[1, s]) and _changed(aa[1, s], ba[1, s]), s
+    assert _changed(va[1, k], ba[1, k]) and torch.allclose(aa[1, :k + 1], ba[1, :k + 1], atol=1e-6)
+    # every clean token dropped: each still sees itself, so no query is left without keys
+    none = _outputs(m, args, clean_keep=torch.zeros_like(keep))
+    assert all(torch.isfinite(x).all() for x in none)
+
+
+def test_clean_kv_dropout_keep_mask_is_clean_video_then_clean_action_tokens():
+    """The keep mask's layout, [clean video (S Lv) | clean action (S J)], each segment-major: dropping only
+    segment k's clean-action slots (row 0) makes its clean actions invisible to later segments while its clean
+    video stays visible; dropping only its clean-video slots (row 1) hides its clean video tokens but not the
+    segment's clean action tokens, which saw that video inside their own segment and carry it on to the later
+    segments (the dropout hides a key, not the information a kept token of the same segment took from it)."""
+    m = _model()
+    B, F, k = 2, 6, 2
+    args = _window_args(m, B, F)
+    keep = _segment_keep(B, F, [[], [k]], [[k], []])
+    base = _outputs(m, args, clean_keep=keep)
+    pv = args["clean_video"].clone()
+    pv[:, k] += torch.randn_like(pv[:, k])
+    pa = args["clean_action"].clone()
+    pa[:, k] += torch.randn_like(pa[:, k])
+    (bv, ba), (vv, va), (av, aa) = base, _outputs(m, args, clean_keep=keep, clean_video=pv), \
+        _outputs(m, args, clean_keep=keep, clean_action=pa)
+    assert torch.allclose(av[0], bv[0], atol=1e-6) and torch.allclose(aa[0], ba[0], atol=1e-6)  # actions hidden
+    assert _changed(vv[0, k + 1], bv[0, k + 1]) and _changed(va[0, k + 1], ba[0, k + 1])  # video seen
+    assert _changed(av[1, k + 1], bv[1, k + 1]) and _changed(aa[1, k + 1], ba[1, k + 1])  # actions seen
+    assert _changed(va[1, k], ba[1, k])  # own segment
+    # the only path left from segment k's clean video to segment k+1 in row 1 runs through its clean actions:
+    # drop those too and it is gone
+    both = _segment_keep(B, F, [[], [k]], [[k], [k]])
+    b2, v2 = _outputs(m, args, clean_keep=both), _outputs(m, args, clean_keep=both, clean_video=pv)
+    assert torch.allclose(v2[0][1, k + 1:], b2[0][1, k + 1:], atol=1e-6)
+    assert torch.allclose(v2[1][1, k + 1:], b2[1][1, k + 1:], atol=1e-6)
+
+
+def _spy_denoise_window(m, sink):
+    """Replace m.denoise_window by a stub that records its arguments by name and returns zero predictions (the
+    draws of `loss` come before the forward, so they are the same; the stub only saves the transformer pass)."""
+    import inspect
+
+    sig = inspect.signature(m.denoise_window)
+
+    def spy(*a, **kw):
+        bound = sig.bind(*a, **kw)
+        bound.apply_defaults()
+        sink.append(dict(bound.arguments))
+        nv, na = bound.arguments["noisy_video"], bound.arguments["noisy_action"]
+        return (None if nv is None else torch.zeros_like(nv)), torch.zeros_like(na)
+
+    m.denoise_window = spy
+
+
+def _objective(**kw):
+    return replace(DEBUG, objective=replace(DEBUG.objective, **kw))
+
+
+def test_loss_draws_clean_kv_dropout_per_token_at_the_configured_rate():
+    """`loss` passes denoise_window a keep mask over the window's S (Lv + J) clean tokens, drawn from the given
+    generator independently per token at rate kv_dropout (0.3, Sec. IV): the dropped fraction of the video and of
+    the action slots is each within 4 standard errors of 0.3, rows differ, the tokens of a frame are not dropped
+    together, the same seed gives the same mask, and
+    kv_dropout = 0 passes None (no dropout)."""
+    c = DEBUG.backbone
+    p, B, S = DEBUG.objective.kv_dropout, 32, DEBUG.objective.segments
+    assert p == 0.3
+    seen = []
+    m = WorldActionModel(DEBUG)
+    _spy_denoise_window(m, seen)
+    batch = _batch(B, 9)
+    for seed in (0, 1, 0):
+        m.loss(batch, generator=torch.Generator().manual_seed(seed))
+    keeps = [s["clean_keep"] for s in seen]
+    nv = S * c.tokens_per_frame
+    n_clean = S * (c.tokens_per_frame + c.actions_per_segment)
+    assert all(k.dtype == torch.bool and k.shape == (B, n_clean) for k in keeps)
+    assert torch.equal(keeps[0], keeps[2]) and not torch.equal(keeps[0], keeps[1])
+    drop = ~torch.cat(keeps[:2])  # two independent draws
+    for part in (drop[:, :nv], drop[:, nv:]):
+        se = math.sqrt(p * (1 - p) / part.numel())
+        assert abs(part.float().mean() - p) < 4 * se, (part.float().mean(), se)
+    assert not (drop == drop[:1]).all(-1)[1:].any()  # not one mask for every row
+    frames = drop[:, :nv].unflatten(1, (S, c.tokens_per_frame))  # per token, not per frame: P(all Lv equal) ~ 0.06
+    assert ((frames == frames[..., :1]).all(-1)).float().mean() < 0.2
+    m0 = WorldActionModel(_objective(kv_dropout=0.0))
+    seen.clear()
+    _spy_denoise_window(m0, seen)
+    m0.loss(batch, generator=torch.Generator().manual_seed(0))
+    assert seen[0]["clean_keep"] is None
+
+
+def _expand_like(sigma, x):
+    """sigma (B, S) -> (B, S, 1, ..., 1) against x (B, S, ...)."""
+    return sigma.reshape(sigma.shape + (1,) * (x.dim() - sigma.dim()))  # (B, S, 1, ..)
+
+
+def _inverse_shift(s, k):
+    """u with shift_sigma(u, k) = s."""
+    return s / (k - (k - 1) * s)
+
+
+def test_noisy_history_renoises_the_clean_video_of_chosen_rows_at_per_frame_levels():
+    """Noisy-history augmentation: in the rows `loss` picks, every frame of the window's clean video is re-noised,
+    x = add_noise(z, e, s) with fresh Gaussian noise e (not the noisy video's) and a level s per frame drawn as
+    documented in dimwam/flow.py, u ~ U[0, flow.history_sigma_max) then shifted by flow.shift_video, so
+    0 < s < shift_sigma(history_sigma_max); that same s is the clean tokens' adaLN level (clean_sigma). In the
+    other rows clean_sigma is 0 and the clean video is the real latents."""
+    from dimwam.flow import shift_sigma
+
+    fl = DEBUG.flow
+    B, F = 32, 9
+    m = WorldActionModel(DEBUG)
+    seen = []
+    _spy_denoise_window(m, seen)
+    batch = _batch(B, F)
+    batch[START] = torch.randint(0, F - DEBUG.objective.segments + 1, (B,), generator=torch.Generator().manual_seed(1))
+    for seed in range(3):
+        m.loss(batch, generator=torch.Generator().manual_seed(seed))
+    us, es = [], []
+    for s in seen:
+        rows = torch.arange(B)[:, None]
+        z = batch[LATENTS][rows, s["frame"]]  # (B, S, ...) the real latents of the window
+        cs, cv = s["clean_sigma"], s["clean_video"]
+        renoised = (cs > 0).any(-1)
+        assert 0 < renoised.sum() < B
+        assert (cs[renoised] > 0).all() and (cs[~renoised] == 0).all()  # a whole row or none of it
+        assert (cs < shift_sigma(fl.history_sigma_max, fl.shift_video)).all()
+        assert torch.equal(cv[~renoised], z[~renoised])
+        assert (cv[renoised] != z[renoised]).flatten(2).all(-1).all()  # every frame of a chosen row re-noised
+        x = _expand_like(cs, z)
+        e = ((cv - (1 - x) * z) / x)[renoised]  # the noise, if cv = add_noise(z, e, cs)
+        xv = _expand_like(s["sigma_video"], z)
+        ev = (s["noisy_video"] - (1 - xv) * z) / xv  # the noisy video's noise
+        assert not torch.allclose(e, ev[renoised], atol=1e-3)  # a draw of its own
+        es.append(e.flatten())
+        us.append(_inverse_shift(cs[renoised], fl.shift_video))
+        assert (cs[renoised].std(-1) > 0).all()  # one level per frame, not per row
+    e, u = torch.cat(es), torch.cat(us)
+    assert abs(e.mean()) < 0.05 and abs(e.std() - 1) < 0.05  # standard Gaussian noise
+    h = fl.history_sigma_max  # u ~ U[0, h): mean h / 2, standard deviation h / sqrt(12)
+    assert abs(u.mean() - h / 2) < 4 * h / math.sqrt(12 * u.numel()) and u.max() > 0.95 * h and u.min() < 0.05 * h
+
+
+def test_noisy_history_picks_rows_with_probability_p():
+    """objective.noisy_history_p is a per-sample probability: over 4 x 64 rows the re-noised fraction is within 4
+    standard errors of p = 0.5; p = 0 leaves every clean video real (clean_sigma 0) and p = 1 re-noises every row."""
+    B = 64
+    batch = _batch(B, 7)
+    frac = {}
+    for p in (0.0, 0.5, 1.0):
+        m = WorldActionModel(_objective(noisy_history_p=p))
+        seen = []
+        _spy_denoise_window(m, seen)
+        for seed in range(4 if p == 0.5 else 1):
+            m.loss(batch, generator=torch.Generator().manual_seed(seed))
+        cs = torch.cat([s["clean_sigma"] for s in seen])
+        frac[p] = (cs > 0).all(-1).float().mean()
+        if p == 0.0:
+            assert (cs == 0).all() and all(torch.equal(s["clean_video"], batch[LATENTS][:, :6]) for s in seen)
+    assert frac[0.0] == 0 and frac[1.0] == 1
+    assert abs(frac[0.5] - 0.5) < 4 * math.sqrt(0.25 / (4 * B)), frac[0.5]
+
+
+def test_the_history_noise_level_conditions_the_clean_tokens():
+    """clean_sigma reaches the model through the clean video tokens' adaLN: raising it at segment k alone changes
+    the predictions that see segment k's clean video (its own noisy actions and every later segment) and none
+    that do not (earlier segments, and segment k's noisy video, which sees clean blocks before its own only)."""
+    m = _model()
+    B, F, k = 2, 6, 2
+    args = _window_args(m, B, F)
+    cs = torch.zeros(B, F)
+    cs[:, k] = 0.4
+    (bv, ba), (cv, ca) = _outputs(m, args), _outputs(m, args, clean_sigma=cs)
+    assert torch.allclose(cv[:, :k + 1], bv[:, :k + 1], atol=1e-6) and torch.allclose(ca[:, :k], ba[:, :k], atol=1e-6)
+    for s in range(k, F):
+        assert _changed(ca[:, s], ba[:, s]), s
+        if s > k:
+            assert _changed(cv[:, s], bv[:, s]), s
