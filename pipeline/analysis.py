@@ -27,22 +27,19 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.bag import BagReader, decode_array, find_bags
+from pipeline.bag import (MEMORY_BANK_KINDS, MEMORY_TOKENS_TOPIC, STAGE_TOPIC, BagReader, decode_array, find_bags,
+                          memory_bank_topic, parse_memory_bank_topic)
 from pipeline.errors import DimwamError
+from pipeline.evaluate import ROLLOUTS
 
 FIGURES = "figures"
-ROLLOUTS = "rollouts.jsonl"  # pipeline/evaluate.py
 RESULTS = "results.json"  # pipeline/results.py
-TOKENS_TOPIC = "/memory/tokens"
-STAGE_TOPIC = "/task/stage"
 MAX_COLUMNS = 60  # decisions drawn in the events figure; more overplot into a solid wedge
-_BANK_RE = re.compile(r"^/memory/bank_(\d+)/(time|mass|valid)$")
 
 
 @dataclass
@@ -70,26 +67,26 @@ def _step(t_ns: int, control_freq: float) -> int:
 def read_trace(bag: Path) -> MemoryTrace | None:
     """The memory trace of a rollout bag, or None if it has no /memory topics (a model without memory)."""
     r = BagReader(bag)
-    keys = {t: _BANK_RE.match(t) for t in r.topics}
-    banks = sorted({int(m.group(1)) for m in keys.values() if m})
+    keys = {t: parse_memory_bank_topic(t) for t in r.topics}
+    banks = sorted({m[0] for m in keys.values() if m})
     if not banks:
         return None
     freq = float(r.metadata.get("env_config", {}).get("control_freq", 20))
     series: dict[str, list[np.ndarray]] = {}
     stamps: list[int] = []
     tokens, stages = None, []
-    for topic, t_ns, msg in r.messages([t for t, m in keys.items() if m] + [TOKENS_TOPIC, STAGE_TOPIC]):
-        if topic == TOKENS_TOPIC:
+    for topic, t_ns, msg in r.messages([t for t, m in keys.items() if m] + [MEMORY_TOKENS_TOPIC, STAGE_TOPIC]):
+        if topic == MEMORY_TOKENS_TOPIC:
             tokens = decode_array(msg)[0]  # (K, N, D); the last one is the end state (PolicyDriver.finish)
         elif topic == STAGE_TOPIC:
             stages.append((_step(t_ns, freq), msg.data))
         else:
             series.setdefault(topic, []).append(decode_array(msg)[0])
-            if topic == f"/memory/bank_{banks[0]}/time":
+            if topic == memory_bank_topic(banks[0], "time"):
                 stamps.append(t_ns)
     try:
-        arrays = {kind: np.stack([np.stack(series[f"/memory/bank_{k}/{kind}"]) for k in banks], 1)  # (T, K, N)
-                  for kind in ("time", "mass", "valid")}
+        arrays = {kind: np.stack([np.stack(series[memory_bank_topic(k, kind)]) for k in banks], 1)  # (T, K, N)
+                  for kind in MEMORY_BANK_KINDS}
     except (KeyError, ValueError):
         raise DimwamError(f"{bag}: the /memory/bank_<k> topics are incomplete or ragged; the bag is damaged, "
                           "rerun that rollout") from None
@@ -298,7 +295,7 @@ def analyze(run: Path, bags: list[Path] | None = None) -> tuple[list[Path], list
         written.append(plot_retained_events(trace, out / f"events_{stem}.png"))
         n_valid = int(trace.valid[-1].sum())
         if trace.tokens is None:
-            notes.append(f"{b}: no {TOKENS_TOPIC} message; skipped the PCA figure")
+            notes.append(f"{b}: no {MEMORY_TOKENS_TOPIC} message; skipped the PCA figure")
         elif n_valid < 2:
             notes.append(f"{b}: only {n_valid} valid event at the end; skipped the PCA figure")
         else:

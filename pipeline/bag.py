@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, NamedTuple, Sequence
@@ -42,6 +43,20 @@ from pipeline.errors import BagError
 BAG_VERSION = 8  # rosbag2 metadata version; see the module docstring
 CUSTOM_DATA_KEY = "dimwam"  # custom_data key holding the episode metadata JSON
 INFO_TOPIC = "/episode/info"
+# The episode topics, for every writer and reader of the bags. Demonstrations and rollouts:
+CAMERA_PREFIX = "/camera"  # image_topic(camera): /camera/<camera>/image/compressed
+JOINT_STATES_TOPIC = "/joint_states"
+TF_TOPIC = "/tf"
+ACTION_TOPIC = "/action"  # the executed action
+STAGE_TOPIC = "/task/stage"  # the stage's name at each change, "end:success" or "end:failure" at the end
+STAGE_INDEX_TOPIC = "/task/stage_index"
+EVENT_TOPIC = "/task/event"
+# rollouts only (pipeline/policy.py): what the model thought
+PREDICTION_PREFIX = "/prediction"  # image_topic(camera, PREDICTION_PREFIX): the imagined next frame
+PREDICTED_ACTION_TOPIC = PREDICTION_PREFIX + "/action"
+MEMORY_TOKENS_TOPIC = "/memory/tokens"
+MEMORY_BANK_KINDS = ("time", "mass", "valid")  # memory_bank_topic(k, kind)
+PROGRESS_TOPIC = "/progress"
 PARTIAL_SUFFIX = ".partial"
 IMAGE_FORMATS = ("jpeg", "png")
 
@@ -126,8 +141,35 @@ def decode_array(msg: Any) -> tuple[np.ndarray, list[str]]:
     return data.reshape(shape), labels
 
 
-def image_topic(camera: str, prefix: str = "/camera") -> str:
+def image_topic(camera: str, prefix: str = CAMERA_PREFIX) -> str:
     return f"{prefix}/{camera}/image/compressed"
+
+
+def memory_bank_topic(k: int, kind: str) -> str:
+    """`/memory/bank_<k>/<kind>`, kind one of MEMORY_BANK_KINDS."""
+    return f"/memory/bank_{k}/{kind}"
+
+
+_MEMORY_BANK_RE = re.compile(rf"^/memory/bank_(\d+)/({'|'.join(MEMORY_BANK_KINDS)})$")
+
+
+def parse_memory_bank_topic(topic: str) -> tuple[int, str] | None:
+    """(k, kind) of a `memory_bank_topic`, None for any other topic."""
+    m = _MEMORY_BANK_RE.match(topic)
+    return (int(m.group(1)), m.group(2)) if m else None
+
+
+def bag_name(task: str, seed: int) -> str:
+    """An episode bag's directory name, in collection and replay alike: `<task>_<seed>`, the seed 7 digits."""
+    return f"{task}_{seed:07d}"
+
+
+def remove_stale_bag(path: str | os.PathLike) -> None:
+    """Delete the bag at `path` and any `.partial` leftover of it, so that its episode is written anew."""
+    p = Path(path)
+    for stale in (p, p.with_name(p.name + PARTIAL_SUFFIX)):
+        if stale.exists():
+            shutil.rmtree(stale)
 
 
 def is_partial(path: str | os.PathLike) -> bool:
@@ -279,7 +321,7 @@ class BagWriter:
         image_rgb: np.ndarray | bytes,
         fmt: str = "jpeg",
         quality: int = 90,
-        prefix: str = "/camera",
+        prefix: str = CAMERA_PREFIX,
     ) -> None:
         """`{prefix}/{camera}/image/compressed` ← RGB uint8 (H, W, 3), or bytes already encoded as `fmt`."""
         if isinstance(image_rgb, (bytes, bytearray, memoryview)):
@@ -299,7 +341,7 @@ class BagWriter:
         names: Sequence[str],
         position: Iterable[float],
         velocity: Iterable[float] | None = None,
-        topic: str = "/joint_states",
+        topic: str = JOINT_STATES_TOPIC,
     ) -> None:
         """`sensor_msgs/msg/JointState` (radians, rad/s; effort left empty)."""
         pos = np.asarray(position, dtype=np.float64).ravel()
@@ -316,7 +358,7 @@ class BagWriter:
         t_ns: int,
         transforms: Mapping[str, tuple[Sequence[float], Sequence[float]]],
         parent: str = "world",
-        topic: str = "/tf",
+        topic: str = TF_TOPIC,
     ) -> None:
         """`tf2_msgs/msg/TFMessage`: {child_frame: (position xyz, quaternion xyzw)} relative to `parent`."""
         out = []

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import ctypes.util
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -21,10 +20,6 @@ from pipeline.workers import run_jobs
 
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
 STORE_NAME, BAGS_NAME = "dataset.zarr", "bags"
-
-
-def bag_name(task: str, seed: int) -> str:
-    return f"{task}_{seed:07d}"
 
 
 def check_rendering() -> None:
@@ -101,6 +96,8 @@ def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool, bal
 
 def plan_jobs(store: EpisodeStore, out: Path, seeds: dict[str, list[int]], env_config: dict) -> list[CollectJob]:
     """Every (task, seed) not yet committed; stale bags of uncommitted seeds are removed so they are redone."""
+    from pipeline.bag import bag_name, remove_stale_bag  # lazy: `dimwam info` reads this module's names
+
     done = {(i["task"], int(i["seed"])) for i in store.infos()}
     jobs = []
     for task, task_seeds in seeds.items():
@@ -108,9 +105,7 @@ def plan_jobs(store: EpisodeStore, out: Path, seeds: dict[str, list[int]], env_c
             if (task, seed) in done:
                 continue
             bag = out / BAGS_NAME / bag_name(task, seed)
-            for stale in (bag, bag.with_name(bag.name + ".partial")):
-                if stale.exists():
-                    shutil.rmtree(stale)
+            remove_stale_bag(bag)
             jobs.append(CollectJob(task, seed, env_config, str(bag)))
     return jobs
 

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pipeline.bag import BagWriter
+from pipeline.bag import ACTION_TOPIC, EVENT_TOPIC, STAGE_INDEX_TOPIC, STAGE_TOPIC, BagWriter
 from pipeline.tasks.base import ACTION_LABELS, JOINT_NAMES, MemoryTaskEnv
 from pipeline.tasks.expert import JointExpert
 
@@ -105,7 +105,7 @@ def run_episode(env: MemoryTaskEnv, seed: int, driver: Driver, bag_path: str | P
             t += 1
             if writer is not None:
                 for when, what in env.events[n_events:]:
-                    writer.write_string("/task/event", stamp_ns(when, cfg.control_freq), what)
+                    writer.write_string(EVENT_TOPIC, stamp_ns(when, cfg.control_freq), what)
             if stop_on_success and env.outcome().success:
                 break
         finish = getattr(driver, "finish", None)
@@ -119,7 +119,7 @@ def run_episode(env: MemoryTaskEnv, seed: int, driver: Driver, bag_path: str | P
                 "events": [[int(w), e] for w, e in env.events], "variant": env.variant, **env.memory_info()}
         info["n_choices"] = env.n_choices
         if writer is not None:
-            writer.write_string("/task/stage", stamp_ns(t, cfg.control_freq), f"end:{'success' if out.success else 'failure'}")
+            writer.write_string(STAGE_TOPIC, stamp_ns(t, cfg.control_freq), f"end:{'success' if out.success else 'failure'}")
             writer.update_metadata(**info)
             bag = str(writer.close())
             writer = None
@@ -140,11 +140,11 @@ def _log_step(writer: BagWriter, env: MemoryTaskEnv, ts: int, p: dict, shot, act
     writer.write_joint_state(ts, JOINT_NAMES + FINGER_NAMES, np.concatenate([p["joint_pos"], p["gripper_qpos"]]),
                              np.concatenate([p["joint_vel"], np.zeros(2, np.float32)]))
     writer.write_tf(ts, env.tf_poses())
-    writer.write_array("/action", ts, action, ACTION_LABELS)
-    writer.write_int("/task/stage_index", ts, int(env.stage))
+    writer.write_array(ACTION_TOPIC, ts, action, ACTION_LABELS)
+    writer.write_int(STAGE_INDEX_TOPIC, ts, int(env.stage))
     if env.stage != last_stage:
         name = env.stage_names[env.stage] if env.stage < len(env.stage_names) else "done"
-        writer.write_string("/task/stage", ts, name)
+        writer.write_string(STAGE_TOPIC, ts, name)
     if shot is not None:
         for cam, img in shot.items():
             writer.write_image(cam, ts, img)

@@ -9,7 +9,6 @@ rebuilt from that file at the end.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -160,6 +159,8 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
     `on_plan(n)` runs once with the number of rollouts still to run, `on_rollout(info)` after each.
     `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own;
     `action_history` False hides the executed actions from the predictions (`WorldActionModel.stream`)."""
+    from pipeline.bag import bag_name, remove_stale_bag  # lazy: `dimwam results` needs no ROS tooling
+
     check_max_steps(max_steps)
     out.mkdir(parents=True, exist_ok=True)
     with exclusive(out):
@@ -177,12 +178,10 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                 for seed in seeds:
                     if (name, task, seed) in have:
                         continue
-                    bag = out / "bags" / name / f"{task}_{seed:07d}" if write_bags else None
+                    bag = out / "bags" / name / bag_name(task, seed) if write_bags else None
                     if bag is not None:
                         bag.parent.mkdir(parents=True, exist_ok=True)
-                        for stale in (bag, bag.with_name(bag.name + ".partial")):
-                            if stale.exists():
-                                shutil.rmtree(stale)
+                        remove_stale_bag(bag)
                     jobs.append(((name, task, seed), replace(job, seed=seed, bag_path=str(bag) if bag else None)))
         if on_plan is not None:
             on_plan(len(jobs))
@@ -271,8 +270,7 @@ def model_defaults(ckpt: Path, skip_video: bool | None, action_history: bool | N
     """(skip_video, action_history) for a checkpoint: as given, or where None what its training implies
     (`StreamingPolicy.predict` and `WorldActionModel.stream`): skip the imagined frame when the actions never saw
     one (skip_video_prob = 1), no action history when it was always hidden (action_history_dropout = 1)."""
-    from dimwam.config import ObjectiveConfig
-    from pipeline.artifacts import config_from_dict
+    from dimwam.config import ObjectiveConfig, config_from_dict
     from pipeline.training import read_checkpoint_config
 
     # fields missing from an older checkpoint take their defaults, as when the model itself is loaded

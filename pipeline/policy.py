@@ -20,7 +20,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pipeline.bag import BagWriter
+from pipeline.bag import (MEMORY_TOKENS_TOPIC, PREDICTED_ACTION_TOPIC, PREDICTION_PREFIX, PROGRESS_TOPIC, BagWriter,
+                          memory_bank_topic)
 from pipeline.episode import stamp_ns
 
 TOKENS_EVERY = 8  # decisions between /memory/tokens messages: tokens are K·N·D floats, the bag stays small
@@ -89,21 +90,21 @@ class PolicyDriver:
         if latents is not None:
             imgs = self.encoder.decode(latents)[0].cpu().numpy()  # (V, H, W, 3) uint8
             for cam, img in zip(self.cams, imgs):
-                bag.write_image(cam, ts, img, prefix="/prediction")
-        bag.write_array("/prediction/action", ts, actions.cpu().numpy(), ACTION_LABELS)
+                bag.write_image(cam, ts, img, prefix=PREDICTION_PREFIX)
+        bag.write_array(PREDICTED_ACTION_TOPIC, ts, actions.cpu().numpy(), ACTION_LABELS)
         mem = extras.get("memory")
         if mem is not None:
             for k in range(mem.time.shape[1]):
-                bag.write_array(f"/memory/bank_{k}/time", ts, mem.time[0, k].cpu().numpy())
-                bag.write_array(f"/memory/bank_{k}/mass", ts, mem.mass[0, k].cpu().numpy())
-                bag.write_array(f"/memory/bank_{k}/valid", ts, mem.valid[0, k].cpu().numpy().astype(np.float64))
+                bag.write_array(memory_bank_topic(k, "time"), ts, mem.time[0, k].cpu().numpy())
+                bag.write_array(memory_bank_topic(k, "mass"), ts, mem.mass[0, k].cpu().numpy())
+                bag.write_array(memory_bank_topic(k, "valid"), ts, mem.valid[0, k].cpu().numpy().astype(np.float64))
             if self.decisions % TOKENS_EVERY == 0:
-                bag.write_array("/memory/tokens", ts, mem.tokens[0].cpu().numpy())
+                bag.write_array(MEMORY_TOKENS_TOPIC, ts, mem.tokens[0].cpu().numpy())
         if extras.get("progress") is not None:
-            bag.write_array("/progress", ts, extras["progress"][0].cpu().numpy())
+            bag.write_array(PROGRESS_TOPIC, ts, extras["progress"][0].cpu().numpy())
 
     def finish(self, bag, ts):
         """The final memory tokens, so analysis always has the end state."""
         mem = self.last_extras.get("memory") if self.last_extras else None
         if bag is not None and mem is not None:
-            bag.write_array("/memory/tokens", ts, mem.tokens[0].cpu().numpy())
+            bag.write_array(MEMORY_TOKENS_TOPIC, ts, mem.tokens[0].cpu().numpy())

@@ -13,11 +13,15 @@ from pipeline.bag import (
     INFO_TOPIC,
     BagReader,
     BagWriter,
+    bag_name,
     decode_array,
     decode_image,
     encode_image,
     find_bags,
     is_complete_bag,
+    memory_bank_topic,
+    parse_memory_bank_topic,
+    remove_stale_bag,
 )
 from pipeline.errors import BagError, DimwamError
 
@@ -197,3 +201,21 @@ def test_writer_refuses_bad_input(tmp_path):
         with pytest.raises(BagError, match="already carries"):
             bag.write_int("/task/stage", 0, 1)
     assert BagReader(tmp_path / "b").topics["/task/stage"].count == 1
+
+
+def test_bag_names_and_stale_removal(tmp_path):
+    assert bag_name("press_button", 1000003) == "press_button_1000003" and bag_name("t", 5) == "t_0000005"
+    done = _write_episode(tmp_path / bag_name("t", 5))
+    leftover = _write_episode(tmp_path / "t_0000006.partial" / "t_0000006")
+    other = _write_episode(tmp_path / bag_name("t", 7))
+    remove_stale_bag(done)
+    remove_stale_bag(tmp_path / "t_0000006")  # only the .partial of it exists
+    remove_stale_bag(tmp_path / "t_0000008")  # nothing there: nothing to do
+    assert not leftover.exists() and sorted(p.name for p in tmp_path.iterdir()) == [other.name]
+
+
+def test_memory_bank_topics_round_trip():
+    assert memory_bank_topic(3, "mass") == "/memory/bank_3/mass"  # the contract: tests/test_replay.py, analysis
+    assert parse_memory_bank_topic(memory_bank_topic(12, "valid")) == (12, "valid")
+    for other in ("/memory/tokens", "/memory/bank_1/other", "/memory/bank_x/time", "/memory/bank_1/time/x"):
+        assert parse_memory_bank_topic(other) is None

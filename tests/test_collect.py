@@ -27,8 +27,8 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline import collect as collect_mod
-from pipeline.bag import BagReader, decode_array, decode_image, find_bags, image_topic
-from pipeline.collect import BAGS_NAME, STORE_NAME, bag_name, check_rendering
+from pipeline.bag import BagReader, bag_name, decode_array, decode_image, find_bags, image_topic
+from pipeline.collect import BAGS_NAME, STORE_NAME, check_rendering
 from pipeline.episode import stamp_ns
 from pipeline.errors import DimwamError
 from pipeline.store import EpisodeStore
