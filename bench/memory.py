@@ -1,9 +1,10 @@
 """Benchmark of DHEM maintenance (dimwam/memory.py `write_events`, Algorithm 1), issue 3.
 
 1. Write time per segment at the paper's memory size (B, K, N, D) = (8, 8, 12, 256), batched against the
-   loop-over-banks reference of tests/test_memory.py (target: at least 20x faster on 2 cores), in float32
-   (the model's dtype) and float64 (the dtype of the equivalence tests); and, for scale, at B = 64, where
-   the tensor passes (cat, norms, dot products, gather) rather than the ~100 small ops dominate.
+   loop-over-banks reference of dimwam/memory_reference.py, Algorithm 1 line by line, that tests/test_memory.py
+   checks `write_events` against (target: at least 20x faster on 2 cores), in float32 (the model's dtype) and
+   float64 (the dtype of the equivalence tests); and, for scale, at B = 64, where the tensor passes
+   (cat, norms, dot products, gather) rather than the ~100 small ops dominate.
 2. Time and bytes per write at trajectory length 10 vs 1,000 segments, float32 (target: flat within 10%:
    memory cost is O(KN), independent of trajectory length).
 
@@ -19,16 +20,12 @@ a write 8x slower (18.0 ms vs 2.2 ms wall at load average 12); `--threads 2` to 
 """
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_memory import event_stream, reference_update, to_banks  # noqa: E402  the reference the tests trust
-
-from dimwam.memory import Branch, MemoryState, write_events  # noqa: E402
+from dimwam.memory import Branch, MemoryState, write_events
+from dimwam.memory_reference import event_stream, reference_update, to_banks  # the reference the tests trust
 
 K, N, D = 8, 12, 256
 ROUNDS = 7

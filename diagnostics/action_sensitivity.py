@@ -1,6 +1,6 @@
 """Which input do a checkpoint's actions follow: the camera frames or the executed-action history?
 
-    python bench/action_sensitivity.py data/pbb data/ckpt/put_back_block/dimwam [more ckpts] [--pairs 4]
+    python diagnostics/action_sensitivity.py data/pbb data/ckpt/put_back_block/dimwam [more ckpts] [--pairs 4]
 
 For pairs of demonstrations (A, B) whose memory variable differs (put_back_block: the block starts on another
 mat, so the reach goes elsewhere), the streaming policy is run teacher-forced on A's first --segments segments
@@ -25,7 +25,7 @@ import numpy as np
 
 def main():
     from pipeline.dataset import open_stores
-    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+    from pipeline.teacher_forced import checkpoints_on, decisions, parser, predict_args
 
     ap = parser(episodes=24, segments=12, segments_help="first segments: the reach of put_back_block")
     ap.add_argument("--pairs", type=int, default=4, help="pairs, taken in order from the first --episodes")

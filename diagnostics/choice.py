@@ -1,6 +1,6 @@
 """Which candidate a rollout's hand goes for on observe_and_pick_up, against the one shown (docs/results.md).
 
-    python bench/choice.py data/eval/suite-6000/bags/dimwam data/observe_and_pick_up/bags [--first 50]
+    python diagnostics/choice.py data/eval/suite-6000/bags/dimwam data/observe_and_pick_up/bags [--first 50]
 
 `dimwam replay`'s choice is the colour of the first candidate *lifted*, so a rollout that goes for the right
 block and then misses the grasp has no choice at all. This measures the attempt instead: the first step after

@@ -1,12 +1,12 @@
 """The memory choice alone: at a demonstration's decision, which option does a checkpoint steer to? (issue 7)
 
-    python bench/decision_choice.py data/rearrange_blocks data/rb-heldout \
+    python diagnostics/decision_choice.py data/rearrange_blocks data/rb-heldout \
         data/ckpt/s6000/rearrange_blocks/{lingbot-va,dimwam} [--episodes 40] [--segments 1]
 
 `dimwam replay`'s choice accuracy counts only the rollouts whose motor skill reached the decision, and those
 rollouts have drifted from the demonstrations by then. This measures the decision without either: each
 demonstration of HELDOUT (collected from seeds no checkpoint trained on) is streamed teacher-forced
-(bench/teacher_forced.py) through its real frames and executed actions up to its decision (the episode's
+(pipeline/teacher_forced.py) through its real frames and executed actions up to its decision (the episode's
 `decision_step`, when the expert sets off for the option its memory variable names; the task's evidence has left
 the model's window by then, `dimwam audit`), and at that decision (and the next --segments - 1) the policy's
 predicted motion is taken: per decision, the last action of its chunk minus the latest executed action, 7
@@ -134,7 +134,7 @@ def main():
 
     from pipeline.results import wilson
     from pipeline.training import load_model
-    from teacher_forced import decisions
+    from pipeline.teacher_forced import decisions
 
     ap = argparse.ArgumentParser()
     ap.add_argument("ref", help="reference demonstrations (the checkpoints' training set)")

@@ -1,6 +1,6 @@
 """Does the fitted image autoencoder keep the small things that matter (block, arm), or only the table?
 
-    python bench/encoder_objects.py data/pbb-heldout [--encoder data/pbb/encoder] [--frames 400]
+    python diagnostics/encoder_objects.py data/pbb-heldout [--encoder data/pbb/encoder] [--frames 400]
 
 Per camera, over frames of the dataset's bags (use demonstrations the encoder was not fitted on): PSNR of the
 reconstruction over all pixels, and over the "foreground" pixels only, those that differ from the per-pixel

@@ -1,6 +1,6 @@
 """Can the task's deciding variable be read back from an encoder's latents? A linear probe, per camera.
 
-    python bench/encoder_probe.py data/pbb data/pbb-heldout --encoder data/pbb/encoder data/encoders/plain4000
+    python diagnostics/encoder_probe.py data/pbb data/pbb-heldout --encoder data/pbb/encoder data/encoders/plain4000
 
 For every episode, the first --frames latent frames (before the arm has moved the block), one feature vector per
 frame; a ridge regression (closed form, lambda chosen on the training folds) to the memory variable's one-hot (or,

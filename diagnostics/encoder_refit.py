@@ -1,8 +1,8 @@
-"""Fit an image autoencoder with a detail-weighted loss, for bench/encoder_objects.py to compare with the default.
+"""Fit an image autoencoder with a detail-weighted loss, for diagnostics/encoder_objects.py to compare with the default.
 
-    python bench/encoder_refit.py data/pbb --out data/encoders/detail20 --detail-weight 20 [--steps 600]
-    python bench/encoder_objects.py data/pbb-heldout --encoder data/encoders/detail20
-    python bench/encoder_refit.py data/pbb --out data/encoders/c32 --detail-weight 0 --latent-channels 32
+    python diagnostics/encoder_refit.py data/pbb --out data/encoders/detail20 --detail-weight 20 [--steps 600]
+    python diagnostics/encoder_objects.py data/pbb-heldout --encoder data/encoders/detail20
+    python diagnostics/encoder_refit.py data/pbb --out data/encoders/c32 --detail-weight 0 --latent-channels 32
 
 Same frames (`pipeline.encode.fit_frames`), architecture and steps as `dimwam encode` on the default preset; only
 the loss differs (`dimwam.encoder.detail_weights`), and optionally the number of latent channels. Saved like a

@@ -1,6 +1,6 @@
 """How far the hand has moved from its start in the first control steps of observe_and_pick_up (docs/results.md).
 
-    python bench/hold_drift.py data/eval/suite-6000/bags/lingbot-va data/eval/suite-6000/bags/dimwam [--first 12]
+    python diagnostics/hold_drift.py data/eval/suite-6000/bags/lingbot-va data/eval/suite-6000/bags/dimwam [--first 12]
 
 While the target is shown (the first CUE_STEPS steps) the demonstrations hold still, and the task fails a
 rollout that moves more than STILL_TOL. Printed, as a markdown table row per directory: the median and the

@@ -1,9 +1,9 @@
 """The ladder table of issue 22 (docs/results.md "The ladder"), built from the outputs of docs/ladder.sh.
 
-    python bench/ladder.py DIR [--out DIR/ladder.md]
+    python diagnostics/ladder.py DIR [--out DIR/ladder.md]
 
 DIR is the ladder's OUT (data/eval/ladder) or its published copy (docs/runs/ladder): `rollouts.jsonl` (the
-closed-loop rollouts, one model per rung), `chunk_error_<task>_<rung>.txt` (bench/offline_actions.py on held-out
+closed-loop rollouts, one model per rung), `chunk_error_<task>_<rung>.txt` (diagnostics/offline_actions.py on held-out
 demonstrations) and `train_<task>_<rung>.json` (steps, summed step time and the command, from the checkpoint's
 metrics.jsonl). One row per rung in RUNGS order: the rung it changes and what it changes, the memory-free stages
 completed closed loop (put_back_block's to_centre and press_button, swap_blocks' move_1), the teacher-forced

@@ -1,6 +1,6 @@
 """Does a checkpoint move towards *this* episode's object, or like the average demonstration?
 
-    python bench/motion_direction.py data/pbb data/ckpt/pbb-policy/lingbot-va [more ckpts] [--episodes 12]
+    python diagnostics/motion_direction.py data/pbb data/ckpt/pbb-policy/lingbot-va [more ckpts] [--episodes 12]
 
 Teacher-forced on the first --segments decisions of each demonstration (the reach of put_back_block), the
 policy's predicted motion (last action of its chunk minus the latest executed action; at decision 0, the chunk's
@@ -16,7 +16,7 @@ import numpy as np
 
 
 def main():
-    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+    from pipeline.teacher_forced import checkpoints_on, decisions, parser, predict_args
 
     args = parser(episodes=12, segments=10).parse_args()
 

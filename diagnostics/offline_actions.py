@@ -1,6 +1,6 @@
 """Teacher-forced action error of checkpoints against the trivial "hold the last action" policy.
 
-    python bench/offline_actions.py data/pbb data/ckpt/pbb-dimwam data/ckpt/pbb-lingbot-va [--episodes 3]
+    python diagnostics/offline_actions.py data/pbb data/ckpt/pbb-dimwam data/ckpt/pbb-lingbot-va [--episodes 3]
 
 For each checkpoint, the streaming policy observes a training episode's real latent frames and executed actions
 one segment at a time (as in closed loop, but never off the demonstration) and predicts the next chunk; the
@@ -16,7 +16,7 @@ import numpy as np
 
 
 def main():
-    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+    from pipeline.teacher_forced import checkpoints_on, decisions, parser, predict_args
 
     args = parser(episodes=3, segments=60).parse_args()
 

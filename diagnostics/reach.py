@@ -1,6 +1,6 @@
 """How close closed-loop rollouts get to the first object, against the demonstrations (docs/results.md).
 
-    python bench/reach.py data/eval/suite/bags/dimwam data/pbb/bags [--first 10] [--object block] [--paths data/pbb/bags]
+    python diagnostics/reach.py data/eval/suite/bags/dimwam data/pbb/bags [--first 10] [--object block] [--paths data/pbb/bags]
 
 For every bag under each directory (rollouts from `dimwam replay`, or demonstrations from `dimwam collect`) it
 reads /tf and /action and prints, per rollout: the smallest end-effector-to-object distance and when it

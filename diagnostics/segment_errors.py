@@ -1,10 +1,10 @@
 """Teacher-forced action error of checkpoints per segment, averaged over demonstrations (docs/results.md).
 
-    python bench/segment_errors.py data/observe_and_pick_up data/ckpt/s6000/observe_and_pick_up/{lingbot-va,dimwam} \
+    python diagnostics/segment_errors.py data/observe_and_pick_up data/ckpt/s6000/observe_and_pick_up/{lingbot-va,dimwam} \
         [--episodes 3] [--segments 40]
 
 The streaming policy observes each demonstration's real frames and executed actions one segment at a time
-(bench/teacher_forced.py) and predicts the next chunk; printed per checkpoint is the largest joint error (rad) of
+(pipeline/teacher_forced.py) and predicts the next chunk; printed per checkpoint is the largest joint error (rad) of
 that chunk against the demonstration's, per segment 1..segments-1, averaged over the episodes. It tells where
 along an episode a model departs from the demonstrations (e.g. during a hold) without closed-loop drift.
 """
@@ -14,7 +14,7 @@ import numpy as np
 
 
 def main():
-    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+    from pipeline.teacher_forced import checkpoints_on, decisions, parser, predict_args
 
     args = parser(episodes=3, segments=40).parse_args()
     for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):

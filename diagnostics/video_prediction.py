@@ -1,6 +1,6 @@
 """How well checkpoints imagine the next frame, against copying the last real one (docs/results.md).
 
-    python bench/video_prediction.py data/pbb data/ckpt/put_back_block/lingbot-va [more ckpts] [--episodes 2]
+    python diagnostics/video_prediction.py data/pbb data/ckpt/put_back_block/lingbot-va [more ckpts] [--episodes 2]
 
 For each checkpoint, the streaming policy observes a training episode's real latent frames and executed actions
 one segment at a time (as in closed loop, never off the demonstration) and imagines the next frame with its
@@ -20,7 +20,7 @@ import numpy as np
 
 
 def main():
-    from teacher_forced import checkpoints_on, decisions, parser, predict_args
+    from pipeline.teacher_forced import checkpoints_on, decisions, parser, predict_args
 
     args = parser(episodes=2, segments=40, segments_help="decisions per episode, from its first frame").parse_args()
 

@@ -168,7 +168,7 @@ def _batches(frames, batch_size, generator):
 def detail_weights(x, weight: float):
     """Per-pixel loss weights (n, 1, H, W) for images x (n, 3, H, W) in [-1, 1]: 1 + weight where a pixel differs
     from its 5x5 neighbourhood mean (summed over RGB, saturating at 0.3): small objects and edges, the few
-    pixels of a block that a plain MSE can drop at no cost (bench/encoder_objects.py measures it)."""
+    pixels of a block that a plain MSE can drop at no cost (diagnostics/encoder_objects.py measures it)."""
     detail = (x - F.avg_pool2d(x, 5, stride=1, padding=2, count_include_pad=False)).abs().sum(1, keepdim=True)
     return 1 + weight * (detail / 0.3).clamp(max=1)
 

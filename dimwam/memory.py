@@ -41,7 +41,8 @@ the first that passes picks the bank's return path, and each return path is a fi
 `_return_paths`) into the bank's pool [slot 0, ..., slot N-1, e_new, e_pq]; one row gather builds the new
 banks. The choice is made under no_grad (it is discrete); tokens reach the new state only through gathers and
 the mass-weighted mean, so gradients flow to the candidates they came from. The cost is about a hundred
-small tensor ops per write whatever B*K is (bench/memory.py measures it against the loop reference).
+small tensor ops per write whatever B*K is (bench/memory.py measures it against the loop reference of
+dimwam/memory_reference.py, Algorithm 1 line by line, which tests/test_memory.py checks this code against).
 """
 
 import functools

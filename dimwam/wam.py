@@ -42,7 +42,7 @@ Design choices (where the paper is silent; docs/design.md, "Model", lists the de
   cloning policy gets as proprioception; it sees no other action), so the motion must come from what the
   cameras show (objective.history_actions > 1 keeps that many latest executed actions, up to the whole latest
   chunk: the latest motion as well as the position); the streaming policy runs the same way with `stream(..., action_history=False)`. Measured
-  cause (bench/action_sensitivity.py): without it the actions follow the executed-action history and ignore
+  cause (diagnostics/action_sensitivity.py): without it the actions follow the executed-action history and ignore
   the frames (behaviour cloning's "copycat" problem; ChauffeurNet's past-motion dropout is the same remedy).
 - Actions enter the model normalised to [-1, 1] by per-dimension bounds stored as buffers (`set_action_stats`,
   e.g. 1%/99% quantiles as LingBot-VA); `loss` takes raw actions and `StreamingPolicy` returns raw actions.

@@ -6,10 +6,10 @@
 #
 # For each rung: train it on DATA/<dir of TASK> into CKPT/TASK/RUNG (one core), then EPISODES closed-loop rollouts
 # from the held-out seeds 1,000,000.. into OUT (one worker), then the teacher-forced chunk error on the held-out
-# demonstrations HELDOUT/<dir> (bench/offline_actions.py) into OUT/chunk_error_TASK_RUNG.txt. Every step resumes:
+# demonstrations HELDOUT/<dir> (diagnostics/offline_actions.py) into OUT/chunk_error_TASK_RUNG.txt. Every step resumes:
 # rerun after an interruption and finished work is kept. Run one task per core, e.g.
 #   bash docs/ladder.sh put_back_block & bash docs/ladder.sh swap_blocks &
-# The table: `python bench/ladder.py OUT` (rung, change, stage counts, chunk error, training time, command).
+# The table: `python diagnostics/ladder.py OUT` (rung, change, stage counts, chunk error, training time, command).
 # Settings (environment): EPISODES [20]  CKPT [data/ckpt/ladder]  OUT [data/eval/ladder]  DATA [data]
 #   HELDOUT [data/heldout]  LOGS [data/logs]
 set -euo pipefail
@@ -18,7 +18,7 @@ EPISODES=${EPISODES:-20}; CKPT=${CKPT:-data/ckpt/ladder}; OUT=${OUT:-data/eval/l
 HELDOUT=${HELDOUT:-data/heldout}; LOGS=${LOGS:-data/logs}
 task=${1:?usage: docs/ladder.sh TASK [RUNG...]}; shift
 case $task in put_back_block) dir=pbb ;; *) dir=$task ;; esac
-# rung -> `dimwam train` options; each rung changes one thing of the one before it (bench/ladder.py has the words)
+# rung -> `dimwam train` options; each rung changes one thing of the one before it (diagnostics/ladder.py has the words)
 declare -A RUNG=(
   [bc]="--model bc"
   [bc-flow]="--model bc --set model.bc.objective=flow"
@@ -65,7 +65,7 @@ PY
       >> "$LOGS/ladder_$task.log" 2>&1
   ) 9> "$LOGS/.ladder_replay.lock"
   if [ -d "$HELDOUT/$dir" ] && [ ! -s "$OUT/chunk_error_${task}_$r.txt" ]; then
-    OMP_NUM_THREADS=1 python bench/offline_actions.py "$HELDOUT/$dir" "$ck" --episodes 10 --segments 1000 \
+    OMP_NUM_THREADS=1 python diagnostics/offline_actions.py "$HELDOUT/$dir" "$ck" --episodes 10 --segments 1000 \
       > "$OUT/chunk_error_${task}_$r.txt.tmp" && mv "$OUT/chunk_error_${task}_$r.txt.tmp" "$OUT/chunk_error_${task}_$r.txt"
   fi
 done

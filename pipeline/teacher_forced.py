@@ -1,4 +1,5 @@
-"""Shared by the offline benches: checkpoints run on demonstrations, teacher-forced, one decision at a time.
+"""Shared by the offline diagnostics (diagnostics/): checkpoints run on demonstrations, teacher-forced, one
+decision at a time.
 
 The streaming policy observes a demonstration's real latent frames and executed actions one segment at a time
 (as in closed loop, but never off the demonstration) and predicts after each observation.
@@ -12,7 +13,7 @@ import torch
 
 
 def parser(episodes: int, segments: int, segments_help: str | None = None) -> argparse.ArgumentParser:
-    """The offline benches' shared arguments: DATA CKPTS..., --episodes, --segments, and how to predict
+    """The offline diagnostics' shared arguments: DATA CKPTS..., --episodes, --segments, and how to predict
     (--noise-scale, --no-action-history, as `dimwam replay`); `predict_args` turns them into `decisions` options."""
     ap = argparse.ArgumentParser()
     ap.add_argument("data")

@@ -1,4 +1,5 @@
-"""The measures of bench/ that docs/results.md quotes, checked on real demonstrations (the session's `collected`)."""
+"""The measures of diagnostics/ that docs/results.md quotes, checked on real demonstrations (the session's
+`collected`), and the ladder table builder (diagnostics/ladder.py) and script (docs/ladder.sh)."""
 from __future__ import annotations
 
 import sys
@@ -12,9 +13,11 @@ from pipeline.bag import BagReader, find_bags
 
 from conftest import ROOT
 
-sys.path.insert(0, str(ROOT / "bench"))
+# diagnostics/ holds scripts (run as `python diagnostics/x.py`), not a package; choice.py and hold_drift.py import
+# their sibling reach.py by its module name, as a script does
+sys.path.insert(0, str(ROOT / "diagnostics"))
 
-import choice  # noqa: E402  (bench/choice.py)
+import choice  # noqa: E402  (diagnostics/choice.py)
 import decision_choice  # noqa: E402
 import hold_drift  # noqa: E402
 import reach  # noqa: E402
@@ -48,7 +51,7 @@ def test_hold_drift_of_a_demonstration_and_of_a_motion(collected):
 
 
 def test_reach_measures_a_demonstration(collected):
-    """bench/reach.py on a put_back_block demonstration: the hand reaches the block and the block is lifted."""
+    """diagnostics/reach.py on a put_back_block demonstration: the hand reaches the block and the block is lifted."""
     eef, block, act = reach.trace(_bag(collected, "put_back_block"), "block")
     assert eef.shape == block.shape and eef.shape[1] == 3 and act.shape[1] == 8
     m = reach.measures(eef, block, act)
@@ -64,7 +67,7 @@ def _decision_episode(value: int, J: int = 4, frames: int = 12, decision: int = 
 
 
 def test_decision_choice_scores_where_a_chunk_heads():
-    """bench/decision_choice.py: demonstrations are scored as their own value; a predicted chunk heading the
+    """diagnostics/decision_choice.py: demonstrations are scored as their own value; a predicted chunk heading the
     other way is scored as the other value; a policy that stays put moves by nothing."""
     J, S = 4, 3
     ref = [_decision_episode(v) for v in (0, 1, 0, 1)]
@@ -121,11 +124,11 @@ def test_decision_choice_shift_measures_the_size_that_auc_ignores():
 
 
 def test_ladder_table_counts_stages_per_rung_from_the_ladders_files(tmp_path):
-    """bench/ladder.py: stage counts from rollouts.jsonl, the chunk-error ratio and training time from the files
+    """diagnostics/ladder.py: stage counts from rollouts.jsonl, the chunk-error ratio and training time from the files
     docs/ladder.sh writes; a replay-only rung (-n0) shows its parent's training; unmeasured rungs are left out."""
     import json
 
-    import ladder  # bench/ladder.py
+    import ladder  # diagnostics/ladder.py
 
     rec = dict(tmc="M(1)", success=False, n_stages=3, n_steps=700)
     rows = [dict(rec, model="bc", task="put_back_block", seed=1_000_000 + i, stages_done=s) for i, s in enumerate([2, 2, 1])]

@@ -1,11 +1,11 @@
 """Contract tests for dimwam/memory.py (DHEM, paper Sec. III-B to III-E).
 
-`reference_update` is a deliberately simple one-bank transcription of Algorithm 1 on Python lists; the batched
-`write_events` must agree with it bank by bank on every return path. bench/memory.py times against it too.
+`reference_update` (dimwam/memory_reference.py) is a deliberately simple one-bank transcription of Algorithm 1 on
+Python lists; the batched `write_events` must agree with it bank by bank on every return path. bench/memory.py
+times against it too.
 """
 
 import math
-from dataclasses import dataclass
 
 import pytest
 import torch
@@ -14,97 +14,10 @@ from dimwam.memory import (
     DHEM, Branch, EventWriter, MemoryConfig, MemoryReader, MemoryState, ProgressHead, diversity_loss,
     merge_priority, progress_loss, progress_targets, write_events,
 )
-
-# -----------------------------------------------------------------------------
-# the loop reference of Algorithm 1, from the paper
-
-
-@dataclass(frozen=True)
-class Event:
-    m: torch.Tensor  # (D,) token
-    t: float  # timestamp
-    alpha: float  # accumulated mass
-    v: bool  # validity
-
-
-def reference_rho(a: Event, b: Event, tau: float) -> float:
-    """eq:merge_priority / eq:new_event_redundancy for two events."""
-    cos = float(torch.dot(a.m, b.m)) / max(float(torch.linalg.norm(a.m) * torch.linalg.norm(b.m)), 1e-8)
-    return (1 + cos) / 2 * math.exp(-abs(a.t - b.t) / tau)
-
-
-def reference_update(bank: list, u: torch.Tensor, i: float, tau: float):
-    """One bank, one segment: Algorithm 1 line by line. bank[0] anchor, bank[-1] latest, bank[1:-1] middle."""
-    N = len(bank)
-    new = Event(u, float(i), 1.0, True)  # line 3
-    if not bank[0].v:  # lines 4-7: fill all slots, slot 1 is the anchor
-        return [new] * N, Branch.INIT
-    anchor, middle, latest = bank[0], list(bank[1:-1]), bank[-1]
-    if latest.t == anchor.t:  # lines 8-11: the latest slot is an initialisation duplicate
-        return [anchor] + middle + [new], Branch.REPLACE_LATEST
-    for r, e in enumerate(middle):  # lines 12-16: a middle initialisation duplicate
-        if e.v and e.t == anchor.t:
-            del middle[r]
-            return [anchor] + middle + [latest, new], Branch.EVICT_DUPLICATE
-    for r, e in enumerate(middle):  # lines 17-21: the first invalid middle slot
-        if not e.v:
-            middle[r] = latest
-            return [anchor] + middle + [new], Branch.FILL_INVALID
-    best, s_best = -math.inf, None  # lines 22-23: eq:eligible_adjacent_pairs, eq:selected_merge_pair
-    for s in range(len(middle) - 1):
-        if middle[s].v and middle[s + 1].v:
-            rho = reference_rho(middle[s], middle[s + 1], tau)
-            if rho > best:  # strict: the earliest pair wins ties
-                best, s_best = rho, s
-    if reference_rho(latest, new, tau) >= best:  # lines 24-27: eq:adaptive_write_threshold
-        return list(bank), Branch.DISCARD
-    p, q = middle[s_best], middle[s_best + 1]  # lines 28-32: eq:mass_merge, compact, move e_N, write e_new
-    a = p.alpha + q.alpha
-    merged = Event((p.alpha * p.m + q.alpha * q.m) / a, (p.alpha * p.t + q.alpha * q.t) / a, a, True)
-    middle[s_best:s_best + 2] = [merged]
-    return [anchor] + middle + [latest, new], Branch.MERGE
-
-
-def to_banks(state: MemoryState) -> list:
-    B, K, N, _ = state.tokens.shape
-    return [[[Event(state.tokens[b, k, n], float(state.time[b, k, n]), float(state.mass[b, k, n]),
-                    bool(state.valid[b, k, n])) for n in range(N)] for k in range(K)] for b in range(B)]
-
-
-def from_banks(banks: list) -> MemoryState:
-    return MemoryState(
-        torch.stack([torch.stack([torch.stack([e.m for e in bank]) for bank in row]) for row in banks]),
-        torch.tensor([[[e.t for e in bank] for bank in row] for row in banks], dtype=torch.float64),
-        torch.tensor([[[e.alpha for e in bank] for bank in row] for row in banks], dtype=torch.float64),
-        torch.tensor([[[e.v for e in bank] for bank in row] for row in banks]),
-    )
-
-
-def reference_write_banks(banks: list, candidates, t, tau: float):
-    """Loop over episodes and banks, updating the nested lists `banks` [B][K] in place; (B, K) branch codes."""
-    B, K = len(banks), len(banks[0])
-    t = torch.as_tensor(t, dtype=torch.float64).expand(B)
-    branches = torch.zeros(B, K, dtype=torch.long)
-    for b in range(B):
-        for k in range(K):
-            banks[b][k], branches[b, k] = reference_update(banks[b][k], candidates[b, k], float(t[b]), tau)
-    return branches
-
+from dimwam.memory_reference import event_stream, from_banks, reference_write_banks, to_banks
 
 # -----------------------------------------------------------------------------
 # helpers
-
-
-def event_stream(B, K, D, T, seed, repeat=0.4):
-    """Random candidates (T, B, K, D): with probability `repeat` a small step from the previous candidate
-    (redundant, so discards happen), else a fresh draw (novel, so merges happen)."""
-    g = torch.Generator().manual_seed(seed)
-    out = [torch.randn(B, K, D, generator=g, dtype=torch.float64)]
-    for _ in range(T - 1):
-        fresh = torch.randn(B, K, D, generator=g, dtype=torch.float64)
-        near = out[-1] + 0.05 * torch.randn(B, K, D, generator=g, dtype=torch.float64)
-        out.append(torch.where(torch.rand(B, K, 1, generator=g) < repeat, near, fresh))
-    return torch.stack(out)
 
 
 def sparse_start(state: MemoryState) -> MemoryState:

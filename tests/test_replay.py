@@ -610,8 +610,8 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     assert ("replay:" + b, "end") in t and ("replay:" + a, "start") not in t
 
 
-def test_decision_choice_bench_on_held_out_demonstrations(run, cli, tmp_path):
-    """bench/decision_choice.py on the module's checkpoints: a held-out demonstration (seed 1) is scored against
+def test_decision_choice_diagnostic_on_held_out_demonstrations(run, cli, tmp_path):
+    """diagnostics/decision_choice.py on the module's checkpoints: a held-out demonstration (seed 1) is scored against
     the training one (seed 0); with one reference value every row is right exactly when the values agree. A
     held-out set sharing the training seeds is refused."""
     held = tmp_path / "held"
@@ -620,16 +620,16 @@ def test_decision_choice_bench_on_held_out_demonstrations(run, cli, tmp_path):
         proc = cli(*args)
         assert proc.returncode == 0, proc.stderr[-3000:]
 
-    def bench(*args):
-        return subprocess.run([sys.executable, str(ROOT / "bench" / "decision_choice.py"), *map(str, args)],
+    def diagnostic(*args):
+        return subprocess.run([sys.executable, str(ROOT / "diagnostics" / "decision_choice.py"), *map(str, args)],
                               capture_output=True, text=True, timeout=600, cwd=ROOT)
 
-    proc = bench(run.data, held, run.mem, run.base, "--segments", 2, "--draws", 2)
+    proc = diagnostic(run.data, held, run.mem, run.base, "--segments", 2, "--draws", 2)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [r.split(" | ") for r in proc.stdout.splitlines() if r.startswith("| ")][1:]  # after the header
     assert [r[0] for r in rows] == ["| demonstrations (ceiling)", *(f"| {ck} (draw {d})" for ck in (run.mem, run.base)
                                                                      for d in (0, 1))]
     values = [EpisodeStore.open(d / "dataset.zarr").infos()[0]["value"] for d in (run.data, held)]
     assert all((r[2], r[3]) == ("1", str(int(values[0] == values[1]))) for r in rows), proc.stdout
-    again = bench(run.data, run.data, run.mem)
+    again = diagnostic(run.data, run.data, run.mem)
     assert again.returncode != 0 and "shares seeds [0]" in again.stderr
