@@ -48,8 +48,10 @@ RUNGS = {
     "wam-act-reg": ("bc-j4", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, every "
                              "frame of the window, the chunk regressed (objective.action_regression); the actions' "
                              "loss alone, no history augmentations; the BC's optimiser and budget"),
-    "wam-act-x0": ("wam-act", "the action head predicts the clean chunk instead of the velocity (bc-flow-x0's "
-                              "change)"),
+    "wam-act-x0": ("bc-flow-x0", "conv head + MLP -> the WAM's transformer (no memory) on 8 tokens per frame, "
+                                 "every frame of the window, and with it the WAM's J = 4 (4-action chunks, all "
+                                 "executed); the clean-chunk flow, the actions' loss alone, no history "
+                                 "augmentations; the BC's optimiser and budget (wam-act-reg with the chunk denoised)"),
     "wam-vid-x0": ("wam-act-x0", "the video loss back (lambda_video 1: the future latents denoised beside the "
                                  "actions, which still do not see the imagined frame)"),
     "wam-ctx": ("wam-act", "loss only on segments whose history is a whole 30-frame window, as at inference "
@@ -85,7 +87,7 @@ def table(root: Path) -> str:
         base = re.sub(r"-(n0|bin|cont|s1n0)$", "", rung)  # a replay-only rung's training is its parent's
         trains = [(t, json.loads(p.read_text())) for t in STAGES if (p := root / f"train_{t}_{base}.json").exists()]
         cells.append("; ".join(f"{x['steps']} steps, {x['train_s'] / 60:.0f} min ({t})" for t, x in trains) or "—")
-        cells.append(f"`{trains[0][1]['command']}`" if trains else "—")
+        cells.append(f"`{' '.join(trains[0][1]['command'].split())}`" if trains else "—")  # one line
         if any(c != "—" for c in cells[3:3 + len(cols) + len(STAGES)]):  # measured: rollouts or a chunk error
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
