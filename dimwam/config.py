@@ -206,11 +206,9 @@ class Preset:
     def __post_init__(self):
         """Derive the shape fields (DERIVED) from the data and encoder configs: one source for each."""
         d = self.data
-        e = self.encoder if self.encoder.image_size == d.image_size else replace(self.encoder, image_size=d.image_size)
-        b = self.model.backbone
-        shape = {"cameras": len(d.cameras), "latent_channels": e.latent_channels, "latent_size": e.latent_size}
-        if any(getattr(b, k) != v for k, v in shape.items()):
-            b = replace(b, **shape)
+        e = replace(self.encoder, image_size=d.image_size)
+        b = replace(self.model.backbone, cameras=len(d.cameras), latent_channels=e.latent_channels,
+                    latent_size=e.latent_size)
         object.__setattr__(self, "encoder", e)  # frozen: derived once, here
         object.__setattr__(self, "model", replace(self.model, backbone=b))
         object.__setattr__(self, "variant", "bc" if self.model.bc is not None else variant_of(self.model))

@@ -250,7 +250,8 @@ class WorldActionModel(ActionBounds):
         """One transformer pass over [noisy video | clean video | noisy action | clean action] of S segments.
 
         frame (B, S) long: consecutive absolute segment indices (RoPE frame coordinates and pi_cur);
-        noisy_video, clean_video (B, S, V, C, h, w), noisy_video None for no noisy video tokens; sigma_video, clean_sigma (B, S) adaLN noise levels;
+        noisy_video, clean_video (B, S, V, C, h, w), noisy_video None for no noisy video tokens;
+        sigma_video, clean_sigma (B, S) adaLN noise levels;
         noisy_action, clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
         memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
         [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or

@@ -464,13 +464,12 @@ def test_memory_tokens_never_enter_the_kv_cache():
     assert not torch.allclose(za, zb) and not torch.allclose(aa, ab)  # memory does condition the prediction
 
 
-def test_partitioned_attention_equals_the_dense_mask():
-    # the training fast path (backbone.partition) must be an exact re-partition of the dense block mask,
-    # with every training-time mask edit: clean-KV dropout and hidden video
-    m = _model()
-    B, F = 2, 8
+def _masked_window(m, seed, B=2, F=8):
+    """Positional arguments of one `denoise_window` call with memory and the training-time mask edits clean-KV
+    dropout and hidden video: (frame, noisy video, its levels, clean video, its levels, noisy actions, their
+    levels, clean actions, text, text mask, memory, keep, hide)."""
     Z = _latents(B, F)
-    g = torch.Generator().manual_seed(5)
+    g = torch.Generator().manual_seed(seed)
     frame = torch.arange(F)[None].expand(B, F) + torch.tensor([[0], [3]])
     a = torch.randn(B, F, 4, 8, generator=g)
     sv, sa, cs = torch.rand(B, F, generator=g), torch.rand(B, F, generator=g), torch.rand(B, F, generator=g)
@@ -479,7 +478,14 @@ def test_partitioned_attention_equals_the_dense_mask():
     c = DEBUG.backbone
     keep = torch.rand(B, F * (c.tokens_per_frame + c.actions_per_segment), generator=g) > 0.3
     hide = torch.rand(B, F, generator=g) > 0.5
-    args = (frame, torch.randn_like(Z), sv, Z, cs, torch.randn_like(a), sa, a, text, tmask, mem, keep, hide)
+    return (frame, torch.randn_like(Z), sv, Z, cs, torch.randn_like(a), sa, a, text, tmask, mem, keep, hide)
+
+
+def test_partitioned_attention_equals_the_dense_mask():
+    # the training fast path (backbone.partition) must be an exact re-partition of the dense block mask,
+    # with every training-time mask edit: clean-KV dropout and hidden video
+    m = _model()
+    args = _masked_window(m, 5)
     with torch.no_grad():
         fast, ref = m.denoise_window(*args), m.denoise_window(*args, dense=True)
     for x, y in zip(fast, ref):
@@ -491,24 +497,13 @@ def test_the_actions_do_not_depend_on_the_noisy_video_tokens():
     same, with every training-time mask edit on (clean-KV dropout, hidden video, action-history dropout), and a
     lambda_video = 0 loss equals the action term of the full model's loss on the same draws."""
     m = _model()
-    B, F = 2, 8
-    Z = _latents(B, F)
-    g = torch.Generator().manual_seed(6)
-    frame = torch.arange(F)[None].expand(B, F) + torch.tensor([[0], [3]])
-    a = torch.randn(B, F, 4, 8, generator=g)
-    sv, sa, cs = torch.rand(B, F, generator=g), torch.rand(B, F, generator=g), torch.rand(B, F, generator=g)
-    text, tmask = m.encode_instruction(TEXT, B)
-    mem = m.memory_readouts(m.event_features(_latents(B, F + 3, seed=1)), frame)
-    c = DEBUG.backbone
-    keep = torch.rand(B, F * (c.tokens_per_frame + c.actions_per_segment), generator=g) > 0.3
-    hide = torch.rand(B, F, generator=g) > 0.5
-    rest = (Z, cs, torch.randn_like(a), sa, a, text, tmask, mem, keep, hide, torch.tensor([True, False]))
+    args = _masked_window(m, 6) + (torch.tensor([True, False]),)  # with action-history dropout in row 0
     with torch.no_grad():
-        vv, va = m.denoise_window(frame, torch.randn_like(Z), sv, *rest)
-        none, va0 = m.denoise_window(frame, None, sv, *rest)
+        vv, va = m.denoise_window(*args)
+        none, va0 = m.denoise_window(args[0], None, *args[2:])
     assert vv is not None and none is None
     assert torch.allclose(va, va0, atol=1e-5), (va - va0).abs().max()
-    batch = _batch(B, 10)
+    batch = _batch(2, 10)
     no_video = WorldActionModel(replace(DEBUG, objective=replace(DEBUG.objective, lambda_video=0.0)))
     no_video.load_state_dict(m.state_dict())
     with torch.no_grad():
