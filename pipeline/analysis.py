@@ -201,9 +201,11 @@ def plot_token_pca(trace: MemoryTrace, path: Path) -> Path:
 def plot_success(rows: list[dict], path: Path) -> Path:
     """Grouped bars: full-task SR per task (groups) and model (bars), 95% Wilson interval as error bars."""
     plt = _plt()
-    models = list(dict.fromkeys(r["model"] for r in rows))
+    from pipeline.results import series
+
+    models = list(dict.fromkeys(series(r) for r in rows))
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    by = {(r["model"], r["task"]): r for r in rows}
+    by = {(series(r), r["task"]): r for r in rows}
     width = 0.8 / len(models)
     fig, ax = plt.subplots(figsize=(max(4.0, 1.2 + 1.3 * len(tasks) * max(1, len(models)) ** 0.5), 3.6))
     for j, m in enumerate(models):
@@ -253,7 +255,7 @@ def choose_rollouts(bags: list[Path]) -> list[Path]:
     groups: dict[tuple, list[tuple[int, bool, Path]]] = {}
     for b in bags:
         meta = BagReader(b).metadata
-        groups.setdefault((meta.get("model", b.parent.name), meta.get("task")), []).append(
+        groups.setdefault((meta.get("model", b.parent.name), meta.get("task"), meta.get("handover")), []).append(
             (int(meta.get("seed", 0)), bool(meta.get("success")), b))
     return [min(eps, key=lambda e: (not e[1], e[0]))[2] for _, eps in sorted(groups.items(), key=lambda g: str(g[0]))]
 
@@ -291,7 +293,8 @@ def analyze(run: Path, bags: list[Path] | None = None) -> tuple[list[Path], list
                              "skipped its memory figures")
                 no_memory.add(model)
             continue
-        stem = f"{model}_{meta.get('task', 'task')}_{meta.get('seed', b.name)}"
+        at = f"_handover-{meta['handover'].replace(':', '')}" if meta.get("handover") else ""
+        stem = f"{model}{at}_{meta.get('task', 'task')}_{meta.get('seed', b.name)}"
         written.append(plot_retained_events(trace, out / f"events_{stem}.png"))
         n_valid = int(trace.valid[-1].sum())
         if trace.tokens is None:

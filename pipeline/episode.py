@@ -85,6 +85,7 @@ def run_episode(env: MemoryTaskEnv, seed: int, driver: Driver, bag_path: str | P
         while t < max_steps:
             p = env.proprio()
             shot = env.render_frames() if render and t % cfg.frame_stride == 0 else None
+            n_events = len(env.events)  # events of this step, the driver's included (the expert's "decision")
             action = driver.act(t, p, shot, writer)
             if action is None:
                 break
@@ -100,7 +101,6 @@ def run_episode(env: MemoryTaskEnv, seed: int, driver: Driver, bag_path: str | P
             if writer is not None:
                 _log_step(writer, env, ts, p, shot, action, last_stage)
             last_stage = env.stage
-            n_events = len(env.events)
             env.step_action(action)
             t += 1
             if writer is not None:

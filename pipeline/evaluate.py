@@ -71,6 +71,7 @@ class ReplayJob:
     noise_scale: float = 1.0  # sampling temperature of the initial noise (--noise-scale)
     action_history: bool = True  # the predictions see the executed actions (`evaluate` resolves None per checkpoint)
     binary_gripper: bool = True  # the gripper command executed as its sign, -1 or +1 (--binary-gripper)
+    handover: str | None = None  # the expert drives up to this point (pipeline/handover.py); None: the whole task
 
     def sampling(self) -> dict:
         """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree."""
@@ -135,12 +136,24 @@ def replay_one(job: ReplayJob, cache: dict):
     driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
                           job.skip_video, seed=job.seed, noise_scale=job.noise_scale, action_history=job.action_history,
                           binary_gripper=job.binary_gripper)
+    if job.handover is not None:
+        from pipeline.handover import Handover, HandoverDriver
+
+        driver = HandoverDriver(driver, Handover.parse(job.handover))
     rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
-                      bag_meta={"model": job.model_name, "checkpoint": job.ckpt})
+                      bag_meta={"model": job.model_name, "checkpoint": job.ckpt, "handover": job.handover})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
                 compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
                 decisions=driver.decisions, actions_per_decision=driver.per_decision, **job.sampling())
+    if job.handover is not None:
+        info.update(handover=job.handover, handover_step=driver.handover_step)
     return info
+
+
+def rollout_key(rec: dict) -> tuple:
+    """What names one rollout in a run: model, task, seed, and the handover point (None: the whole task), so that
+    a handover rollout and a full one of the same seed are two rollouts, tabulated apart."""
+    return rec["model"], rec["task"], rec["seed"], rec.get("handover")
 
 
 def torch_threads():
@@ -153,12 +166,13 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
              steps_video=None, steps_action=None, skip_video=None, write_bags=True,
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
              encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None,
-             binary_gripper: bool = True,
+             binary_gripper: bool = True, handover: str | None = None,
              on_plan: Callable[[int], None] | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
     `on_plan(n)` runs once with the number of rollouts still to run, `on_rollout(info)` after each.
     `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own;
-    `action_history` False hides the executed actions from the predictions (`WorldActionModel.stream`)."""
+    `action_history` False hides the executed actions from the predictions (`WorldActionModel.stream`);
+    `handover` ("decision", "stage:N") has the task's expert drive up to that point (pipeline/handover.py)."""
     from pipeline.bag import bag_name, remove_stale_bag  # lazy: `dimwam results` needs no ROS tooling
 
     check_max_steps(max_steps)
@@ -166,19 +180,20 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
     with exclusive(out):
         log = out / ROLLOUTS
         done = read_rollouts(log, repair=True) if log.exists() else []
-        have = {(o["model"], o["task"], o["seed"]) for o in done}
+        have = {rollout_key(o) for o in done}
         jobs = []
         for ckpt, name in zip(ckpts, names):
             sv, ah = model_defaults(ckpt, skip_video, action_history)
             for task in tasks:
                 job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, sv,
                                 max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale, ah,
-                                binary_gripper)
+                                binary_gripper, handover)
                 check_same_run(done, job, out)
                 for seed in seeds:
-                    if (name, task, seed) in have:
+                    if (name, task, seed, handover) in have:
                         continue
-                    bag = out / "bags" / name / bag_name(task, seed) if write_bags else None
+                    bags = out / "bags" / name if handover is None else out / "bags" / f"{name}@{handover_dir(handover)}"
+                    bag = bags / bag_name(task, seed) if write_bags else None
                     if bag is not None:
                         bag.parent.mkdir(parents=True, exist_ok=True)
                         remove_stale_bag(bag)
@@ -193,6 +208,11 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
                 if on_rollout is not None:
                     on_rollout(info)
     return done
+
+
+def handover_dir(point: str) -> str:
+    """The bag dir suffix of a handover run: OUT/bags/<model>@handover-decision/, ...@handover-stage2/."""
+    return "handover-" + point.replace(":", "")
 
 
 def source_label(src: Path) -> str:
@@ -237,7 +257,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
                 continue
             if by_source:
                 rec = {**rec, "model": f"{rec['model']}@{label}"}
-            key = (rec["model"], rec["task"], rec["seed"])
+            key = rollout_key(rec)
             if key in merged:
                 old, where = merged[key]
                 if not _same_rollout(old, rec):
@@ -251,8 +271,8 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
     if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged
-        kept = [r for r in read_rollouts(target) if (r["model"], r["task"], r["seed"]) not in merged
-                or not _same_rollout(merged[r["model"], r["task"], r["seed"]][0], r)]
+        kept = [r for r in read_rollouts(target) if rollout_key(r) not in merged
+                or not _same_rollout(merged[rollout_key(r)][0], r)]
         if kept:
             r = kept[0]
             raise DimwamError(f"{out} holds {len(kept)} rollout(s) that this merge does not (e.g. {r['model']} on "
@@ -285,7 +305,7 @@ def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:
     # binary_gripper came later: rollouts logged before it executed the gripper command as predicted
     defaults = {**ReplayJob("", "", "", 0, None, None, None, False).sampling(), "binary_gripper": False}
     for o in done:
-        if o["model"] != job.model_name or o["task"] != job.task:
+        if o["model"] != job.model_name or o["task"] != job.task or o.get("handover") != job.handover:
             continue
         if o.get("checkpoint") != job.ckpt:
             raise DimwamError(f"{out} already holds {job.task} rollouts of model {job.model_name!r} from another "
@@ -301,4 +321,5 @@ def outcome_rows(outcomes: list[dict]) -> list[dict]:
     return [{"model": o["model"], "task": o["task"], "tmc": o["tmc"], "seed": o["seed"], "success": o["success"],
              "stages_done": o["stages_done"], "n_stages": o["n_stages"], "choice": o.get("choice"),
              "value": o.get("value"), "n_choices": o.get("n_choices", 0), "n_steps": o["n_steps"],
-             "bag": o.get("bag"), "stage_names": o.get("stage_names")} for o in outcomes]
+             "bag": o.get("bag"), "stage_names": o.get("stage_names"), "handover": o.get("handover"),
+             "handover_step": o.get("handover_step")} for o in outcomes]

@@ -53,7 +53,10 @@ class PolicyDriver:
         if self.J % env.config.frame_stride:
             raise ValueError(f"the model's {self.J} actions per segment are not a multiple of the env's frame stride")
 
-    def act(self, t, proprio, frames, bag: BagWriter | None):
+    def act(self, t, proprio, frames, bag: BagWriter | None, execute: np.ndarray | None = None):
+        """The next action. `execute`: an action to execute instead of the policy's own (the expert's, while the
+        policy watches before a handover, pipeline/handover.py); the policy still observes and predicts as in its
+        own rollouts, and the executed action is what its next observation sees."""
         import time
 
         if t % self.J == 0:  # a new segment: observe its frame; decide when the last chunk is used up
@@ -81,6 +84,8 @@ class PolicyDriver:
                 self.decisions += 1
             self.compute_s.append(time.perf_counter() - t0)
         a = self.queue.pop(0)
+        if execute is not None:
+            a = np.asarray(execute, np.float64)
         self.executed.append(a.astype(np.float32))
         return a
 

@@ -31,17 +31,24 @@ def _json_order(text: str) -> tuple:
     return (text == "null", len(text), text)
 
 
+def series(row: dict) -> str:
+    """A row's model as the tables name it: the model, and for a handover run its point (never one cell with the
+    model's full-task rollouts)."""
+    return row["model"] if row.get("handover") is None else f"{row['model']} @ {row['handover']}"
+
+
 def summarize(outcomes: list[dict]) -> list[dict]:
-    """Rows per (model, task) from raw per-rollout outcomes (keys: model, task, success, stages_done, n_stages,
-    choice, value, n_choices)."""
+    """Rows per (model, task, handover point) from raw per-rollout outcomes (keys: model, task, success,
+    stages_done, n_stages, choice, value, n_choices; handover, handover_step for handover runs)."""
     groups = defaultdict(list)
     for o in outcomes:
-        groups[(o["model"], o["task"])].append(o)
+        groups[(o["model"], o["task"], o.get("handover"))].append(o)
     rows = []
-    for (model, task), eps in groups.items():
+    for (model, task, handover), eps in groups.items():
         n, k = len(eps), sum(bool(e["success"]) for e in eps)
         lo, hi = wilson(k, n)
         row = {"model": model, "task": task, "tmc": eps[0].get("tmc", ""), "n": n, "sr": k / n, "sr_lo": lo, "sr_hi": hi,
+               "handover": handover,
                "ssr": sum(e["stages_done"] / max(1, e["n_stages"]) for e in eps) / n,
                # rollouts by the number of stages they completed, 0..the most stages any of them had: where they stop
                "stages_hist": [sum(e["stages_done"] == s for e in eps)
@@ -52,7 +59,8 @@ def summarize(outcomes: list[dict]) -> list[dict]:
         kc = eps[0].get("n_choices") or 0
         if kc:
             right = sum(e.get("choice") is not None and e["choice"] == e.get("value") for e in eps)
-            row.update(choice_acc=right / n, chance=1.0 / kc)
+            c_lo, c_hi = wilson(right, n)
+            row.update(choice_acc=right / n, choice_lo=c_lo, choice_hi=c_hi, chance=1.0 / kc)
             # per answer (value of the memory variable): its rollouts and the choices they made (None: none made).
             # A model that always chooses the same way shows here at once, where choice_acc looks like chance.
             by_value = defaultdict(list)
@@ -61,6 +69,8 @@ def summarize(outcomes: list[dict]) -> list[dict]:
             row["choices_by_value"] = {
                 v: dict(sorted(((json.dumps(c), cs.count(c)) for c in set(cs)), key=lambda kv: _json_order(kv[0])))
                 for v, cs in sorted(by_value.items(), key=lambda kv: _json_order(kv[0]))}
+        if handover is not None:  # rollouts in which the policy got control (a step cap can come first)
+            row["took_over"] = sum(e.get("handover_step") is not None for e in eps)
         rows.append(row)
     return rows
 
@@ -112,7 +122,7 @@ def choices_table(rows: list[dict]) -> str:
             n = sum(made.values())
             chose = n - made.get("null", 0)
             cells = " · ".join(f"{'none' if c == 'null' else c}: {k}" for c, k in made.items())
-            lines.append(f"| {r['model']} | {r['task']} | {v} | {n} | {chose} | {made.get(v, 0)} | {cells} |")
+            lines.append(f"| {series(r)} | {r['task']} | {v} | {n} | {chose} | {made.get(v, 0)} | {cells} |")
     return "\n".join(lines)
 
 
@@ -126,23 +136,57 @@ def stages_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def handover_table(rows: list[dict]) -> str:
+    """Handover runs (pipeline/handover.py): per model, task and point, the memory choice the policy made after
+    taking over, against chance, and the full-task success after the handover, with Wilson intervals."""
+    from pipeline.handover import handover_label
+
+    lines = ["| Model | Task | Handover | n | took over | Choice acc. % [95% CI] | Chance % | SR after handover % "
+             "[95% CI] | SSR % |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        acc = (f"{_pct(r['choice_acc'])} [{_pct(r['choice_lo'])}, {_pct(r['choice_hi'])}]" if "choice_acc" in r
+               else "—")
+        lines.append(f"| {r['model']} | {r['task']} | {handover_label(r['handover'])} | {r['n']} | {r['took_over']} | "
+                     f"{acc} | {_pct(r.get('chance'))} | {_pct(r['sr'])} [{_pct(r['sr_lo'])}, {_pct(r['sr_hi'])}] | "
+                     f"{_pct(r['ssr'])} |")
+    return "\n".join(lines)
+
+
+def _full_sections(rows: list[dict]) -> str:
+    n = max(r["n"] for r in rows)
+    return ("## Full-task success rate (%), 95% Wilson interval\n\n" + success_table(rows)
+            + f"\n\nn is small (at most {n} rollouts per cell): differences inside the intervals are not evidence.\n\n"
+            "## Stage success and memory choice\n\n" + detail_table(rows) + "\n\n"
+            "## Where the rollouts stop\n\n" + stages_table(rows) + "\n"
+            + ("\n## Memory choice, by answer\n\n" + choices_table(rows) + "\n"
+               if any("choices_by_value" in r for r in rows) else ""))
+
+
+def _handover_sections(rows: list[dict]) -> str:
+    return ("## Handover: the scripted expert drives up to the point, the policy from there\n\n"
+            "The policy watched every frame before the handover (its cache and memory written from them), so its "
+            "choice measures its memory; SR counts the stages after the handover too. Not comparable with the "
+            "full-task tables: the motor stages before the handover were the expert's.\n\n"
+            + handover_table(rows) + "\n"
+            + ("\n## Handover: memory choice, by answer\n\n" + choices_table(rows) + "\n"
+               if any("choices_by_value" in r for r in rows) else ""))
+
+
 def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
-    """results.json (raw outcomes), results.csv (rows) and results.md (tables) in `out`."""
+    """results.json (raw outcomes), results.csv (rows) and results.md (tables) in `out`: the full-task rollouts'
+    tables, then the handover runs' apart."""
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(outcomes)
     (out / "results.json").write_text(json.dumps({"rollouts": outcomes, "rows": rows}, indent=1))
     buf = io.StringIO()
-    fields = ["model", "task", "tmc", "n", "sr", "sr_lo", "sr_hi", "ssr", "choice_acc", "chance"]
+    fields = ["model", "task", "tmc", "handover", "n", "sr", "sr_lo", "sr_hi", "ssr", "choice_acc", "choice_lo",
+              "choice_hi", "chance"]
     w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
     w.writerows(rows)
     (out / "results.csv").write_text(buf.getvalue())
-    n = max(r["n"] for r in rows)
-    (out / "results.md").write_text(
-        "## Full-task success rate (%), 95% Wilson interval\n\n" + success_table(rows)
-        + f"\n\nn is small (at most {n} rollouts per cell): differences inside the intervals are not evidence.\n\n"
-        "## Stage success and memory choice\n\n" + detail_table(rows) + "\n\n"
-        "## Where the rollouts stop\n\n" + stages_table(rows) + "\n"
-        + ("\n## Memory choice, by answer\n\n" + choices_table(rows) + "\n" if any("choices_by_value" in r for r in rows)
-           else ""))
+    full = [r for r in rows if r["handover"] is None]
+    hand = [r for r in rows if r["handover"] is not None]
+    (out / "results.md").write_text("\n".join(part for part in (_full_sections(full) if full else "",
+                                                               _handover_sections(hand) if hand else "") if part))
     return rows

@@ -36,6 +36,11 @@ def replay(
     no_bags: bool = typer.Option(False, "--no-bags", help="Do not write rollout bags (faster)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Cap each rollout at this many control steps "
                                             "(default: the task's horizon)."),
+    handover: Optional[str] = typer.Option(None, "--handover", help="Handover evaluation: the task's scripted "
+                                           "expert drives up to this point while the policy watches, then the "
+                                           "policy takes over: `decision` (where the evidence has left the local "
+                                           "window: the choice measures memory) or `stage:N` (after N stages, "
+                                           "earlier: labelled so in the tables). Tabulated apart from full runs."),
 ):
     """Run each checkpoint's policy closed-loop from held-out seeds and tabulate SR, SSR and choice accuracy.
 
@@ -52,6 +57,14 @@ def replay(
     from pipeline.tasks import resolve_tasks
 
     tasks = resolve_tasks(task)
+    if handover is not None:
+        from pipeline.handover import Handover
+        from pipeline.tasks import task_class
+
+        point = Handover.parse(handover)
+        for t in tasks:
+            point.check_task(task_class(t))
+        handover = point.point
     rank, world = rank_world()
     seeds = eval_seeds(episodes, seed, rank, world)
     if world > 1:
@@ -73,9 +86,9 @@ def replay(
         outcomes = evaluate(ckpts, names, tasks, seeds, out, workers, steps_video, steps_action, skip_video,
                             write_bags=not no_bags, on_rollout=tick, max_steps=max_steps, encoder=encoder,
                             noise_scale=noise_scale, action_history=action_history, on_plan=progress.plan,
-                            binary_gripper=binary_gripper)
+                            binary_gripper=binary_gripper, handover=handover)
     # the tables cover every task these model names were evaluated on in OUT (one replay per task builds a
     # suite table, as the paper's Table II), on this run's seeds
-    keep = [o for o in outcomes if o["model"] in names and o["seed"] in set(seeds)]
+    keep = [o for o in outcomes if o["model"] in names and o["seed"] in set(seeds)]  # full and handover runs
     write_results(out, outcome_rows(keep))
     typer.echo((out / "results.md").read_text())

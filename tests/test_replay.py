@@ -633,3 +633,107 @@ def test_decision_choice_diagnostic_on_held_out_demonstrations(run, cli, tmp_pat
     assert all((r[2], r[3]) == ("1", str(int(values[0] == values[1]))) for r in rows), proc.stdout
     again = diagnostic(run.data, run.data, run.mem)
     assert again.returncode != 0 and "shares seeds [0]" in again.stderr
+
+
+# --- handover evaluation (issue 23) --------------------------------------------------------------------------
+
+def _handover_rollout(run, ckpt, point="decision", extra_segments=2):
+    """One in-process handover rollout of `ckpt` on the first held-out seed, stopped `extra_segments` after the
+    handover, beside the expert's own demonstration of the seed: (driver, rollout, demonstration, model, encoder)."""
+    from pipeline.artifacts import load_encoder
+    from pipeline.episode import ExpertDriver, run_episode
+    from pipeline.handover import Handover, HandoverDriver
+    from pipeline.policy import PolicyDriver
+    from pipeline.tasks import make_task
+    from pipeline.tasks.base import EnvConfig
+    from pipeline.training import load_model
+
+    model, _, info, _ = load_model(ckpt)
+    encoder = load_encoder(Path(info.encoder_path))
+    env = make_task(TASK, EnvConfig.from_dict(info.env_config))
+    demo = run_episode(env, SEEDS[0], ExpertDriver())
+    decision = demo.info["decision_step"]
+    driver = HandoverDriver(PolicyDriver(model, encoder, env.instruction, seed=SEEDS[0]), Handover.parse(point))
+    rec = run_episode(env, SEEDS[0], driver, max_steps=decision + (extra_segments + 1) * run.J)
+    return driver, rec, demo, model, encoder
+
+
+def test_handover_prefix_is_the_experts_and_the_memory_is_what_observe_builds(run, one_thread):
+    import torch
+
+    driver, rec, demo, model, encoder = _handover_rollout(run, run.mem)
+    d, h = demo.info["decision_step"], driver.handover_step
+    assert h is not None and h % run.J == 0 and d <= h < d + run.J, (d, h)
+    assert [h, "handover"] in rec.info["events"] and [d, "decision"] in rec.info["events"]
+    # before the decision: the expert's actions and the frames it saw, exactly; until the boundary: its last action
+    np.testing.assert_array_equal(rec.steps["action"][:d], demo.steps["action"][:d].astype(np.float32))
+    assert (rec.steps["action"][d:h] == rec.steps["action"][d - 1]).all()
+    stride = rec.frames["frame_step"][1] - rec.frames["frame_step"][0]
+    k = d // stride + 1  # frames rendered at steps <= d
+    for cam in ("image_head", "image_front"):
+        np.testing.assert_array_equal(rec.frames[cam][:k], demo.frames[cam][:k])
+    # after the handover the policy acts: not the expert's held action
+    assert not (rec.steps["action"][h:] == rec.steps["action"][h - 1]).all()
+    # the memory at the handover is the one `observe` builds from the same frames and executed actions
+    stream = model.stream(demo.info["instruction"], batch=1)
+    cams = [c.removeprefix("image_") for c in ("image_head", "image_front")]
+    for t in range(0, h + 1, run.J):
+        obs = np.stack([rec.frames[f"image_{c}"][t // stride] for c in cams])[None]
+        done = torch.from_numpy(rec.steps["action"][t - run.J:t][None]) if t else None
+        stream.observe(encoder.encode(torch.from_numpy(obs)), done)
+    want, got = stream.memory, driver.memory_at_handover
+    for field in ("tokens", "time", "mass", "valid"):
+        assert torch.equal(getattr(want, field), getattr(got, field)), field
+    assert int(got.valid.sum()) > 0
+
+
+def test_handover_works_for_a_memory_free_model(run, one_thread):
+    driver, rec, _, _, _ = _handover_rollout(run, run.base, extra_segments=1)
+    assert driver.handover_step is not None and driver.memory_at_handover is None
+    assert rec.info["n_steps"] > driver.handover_step
+
+
+def test_handover_points_are_checked_in_one_line(run, cli, user_error, tmp_path):
+    from pipeline.handover import Handover
+
+    for bad, needle in (("later", "--handover 'later'"), ("stage:0", "stage:N"), ("stage:3", "has 3 stages")):
+        user_error(cli("replay", run.base, "--task", TASK, "-n", 1, "--out", tmp_path / "x", "--workers", 0,
+                       "--handover", bad), needle)
+    no_decision = type("NoDecision", (), {"name": "no_decision", "has_decision": False, "stage_names": ("a", "b")})
+    with pytest.raises(DimwamError, match="no_decision has no decision event.*stage:N"):
+        Handover.parse("decision").check_task(no_decision)
+    Handover.parse("stage:1").check_task(no_decision)
+    assert not (tmp_path / "x").exists()
+
+
+def test_handover_run_is_recorded_bagged_and_tabulated_apart(run, cli, tmp_path):
+    out = tmp_path / "eval"
+    shutil.copytree(run.out, out)  # the module's full-task rollouts of both models, 40 steps each
+    full = _rollouts(out)
+    proc = cli("replay", run.base, "--task", TASK, "-n", 1, "--out", out, "--workers", 0, "--handover", "decision",
+               "--max-steps", 300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    recs = _rollouts(out)
+    assert recs[:len(full)] == full  # the full-task rollouts of the same seed are kept, not replaced
+    (new,) = recs[len(full):]
+    assert new["handover"] == "decision" and new["seed"] == SEEDS[0] and new["model"] == BASE
+    assert new["handover_step"] % run.J == 0 and new["handover_step"] >= new["decision_step"]
+    bag = out / "bags" / f"{BASE}@handover-decision" / f"{TASK}_{SEEDS[0]:07d}"
+    reader = BagReader(bag)
+    events = [(t, m.data) for _, t, m in reader.messages(["/task/event"])]
+    assert [e for _, e in events].count("handover") == 1 and "decision" in [e for _, e in events]
+    # the model's topics start at frame 0, as in a full rollout: it predicted while it watched
+    first = min(t for _, t, _ in reader.messages(["/prediction/action"]))
+    assert first == 1 and reader.metadata["handover"] == "decision"
+    md = (out / "results.md").read_text()
+    assert md.index("## Full-task success rate") < md.index("## Handover")
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    base_rows = sorted((r["handover"] or "", r["n"]) for r in rows if r["model"] == BASE)
+    assert base_rows == [("", 1), ("decision", 1)]  # this run's seeds: the full rollout of seed 0 and the handover
+    # resuming does nothing; `dimwam results` over the dir keeps both apart as well
+    assert cli("replay", run.base, "--task", TASK, "-n", 1, "--out", out, "--workers", 0, "--handover", "decision",
+               "--max-steps", 300).returncode == 0
+    assert len(_rollouts(out)) == len(recs)
+    proc = cli("results", out, "--out", tmp_path / "merged")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "| lingbot | put_back_block | decision | 1 | 1 |" in (tmp_path / "merged" / "results.md").read_text()

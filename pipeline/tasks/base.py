@@ -165,6 +165,9 @@ class MemoryTaskEnv(ManipulationEnv):
     # cameras that keep the evidence visible after its interval; declared, since metadata cannot show it.
     # The paper's audit (Table I) found the wrist view leaks the initial state through the arm's pose.
     leaking_cameras: dict = {"wrist": "pose-dependent leakage (paper Table I); not measured here"}
+    # the expert marks a "decision" event where the memory-dependent choice begins, after the evidence has left
+    # the local window: the audit's decision step and the default handover point of `dimwam replay --handover`
+    has_decision: bool = True
 
     def __init__(self, config: EnvConfig | None = None, seed: int = 0):
         self.config = config or EnvConfig()
