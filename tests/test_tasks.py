@@ -204,3 +204,31 @@ def test_expert_100_seeds(name):
     env.close()
     assert wins >= 95, f"{name}: expert succeeded on {wins}/100 seeds"
     assert min(gaps) > window_steps(name), f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"
+
+
+def test_put_back_block_counts_its_stages_only_in_the_instructions_order():
+    """A rollout once put the block back before its press registered and was credited (issue 28): centre, back on
+    its start mat, then the press. The press counts only with the block at the centre, so that is one stage."""
+    from pipeline.tasks import expert as ex
+    from pipeline.tasks.put_back_block import CENTRE, HALF, MATS
+
+    env = make_task("put_back_block")
+
+    def out_of_order():
+        c = ex.Cursor(env)
+        start = env.body_pos("block")
+        yield from ex.pick(c, start[:2], HALF, env.variant["yaw"])
+        yield from ex.place(c, CENTRE, HALF, surface=0.004)
+        yield from ex.pick(c, env.body_pos("block")[:2], HALF, 0.0)
+        yield from ex.place(c, MATS[env.variant["start_mat"]], HALF, surface=0.004)
+        top, _ = env.button_zone("button")
+        yield from ex.press(c, top)
+        yield from ex.gripper(c, ex.GRIPPER_OPEN)
+        yield from ex.home(c, env)
+
+    env.expert = out_of_order
+    rec = run_episode(env, 3, ExpertDriver(), render=False)
+    assert rec.info["events"] and rec.info["events"][-1][1] == "press:button"  # the press itself registered
+    assert env.mat_under_block() == env.variant["start_mat"]
+    assert rec.info["stages_done"] == 1 and not rec.info["success"]
+    env.close()
