@@ -7,7 +7,10 @@ closed-loop rollouts, one model per rung), `chunk_error_<task>_<rung>.txt` (diag
 demonstrations) and `train_<task>_<rung>.json` (steps, summed step time and the command, from the checkpoint's
 metrics.jsonl). One row per rung in RUNGS order: the rung it changes and what it changes, the memory-free stages
 completed closed loop (put_back_block's to_centre and press_button, swap_blocks' move_1), the teacher-forced
-chunk error as a ratio to holding still (< 1: better than standing still), training time and command.
+chunk error as a ratio to holding still (< 1: better than standing still), training time and command. Where a
+rung also has handover rollouts (`dimwam replay --handover decision`: the expert drives up to the memory decision,
+the rung's policy from there; pipeline/handover.py), two more columns give put_back_block's choice (the mat the
+block went to is its start mat) and success after the handover; the stage columns count full-task rollouts only.
 """
 from __future__ import annotations
 
@@ -54,6 +57,10 @@ RUNGS = {
                                  "augmentations; the BC's optimiser and budget (wam-act-reg with the chunk denoised)"),
     "wam-vid-x0": ("wam-act-x0", "the video loss back (lambda_video 1: the future latents denoised beside the "
                                  "actions, which still do not see the imagined frame)"),
+    "wam-act-x0-1500": ("wam-act-x0", "half the steps (1,500; the same cosine schedule over them)"),
+    "wam-mem-x0": ("wam-act-x0", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default preset's)"),
+    "wam-mem-x0-1500": ("wam-act-x0-1500", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "
+                                           "preset's), at 1,500 steps"),
     "wam-ctx": ("wam-act", "loss only on segments whose history is a whole 30-frame window, as at inference "
                            "(windows of 60 segments, 4 per step)"),
 }
@@ -71,10 +78,15 @@ def chunk_ratio(path: Path) -> float | None:
 def table(root: Path) -> str:
     from pipeline.evaluate import read_rollouts
 
-    recs = read_rollouts(root / "rollouts.jsonl") if (root / "rollouts.jsonl").exists() else []
+    every = read_rollouts(root / "rollouts.jsonl") if (root / "rollouts.jsonl").exists() else []
+    recs = [r for r in every if r.get("handover") is None]
+    hand = [r for r in every if r.get("handover") == "decision" and r["task"] == "put_back_block"]
     cols = [(t, label, k) for t, stages in STAGES.items() for label, k in stages]
     head = ["rung", "from", "change"] + [f"{t} {label}" for t, label, _ in cols] + \
-        [f"chunk error / hold ({t})" for t in STAGES] + ["training (step time)", "command"]
+        [f"chunk error / hold ({t})" for t in STAGES]
+    if hand:
+        head += ["put_back_block handover: right mat (chance 1/4)", "handover: success"]
+    head += ["training (step time)", "command"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rung, (parent, change) in RUNGS.items():
         cells = [rung, parent or "—", change]
@@ -84,11 +96,15 @@ def table(root: Path) -> str:
         for t in STAGES:
             ratio = chunk_ratio(root / f"chunk_error_{t}_{rung}.txt")
             cells.append(f"{ratio:.2f}" if ratio is not None else "—")
+        if hand:
+            hs = [r for r in hand if r["model"] == rung]
+            cells += ([f"{sum(r.get('choice') == r.get('value') for r in hs)}/{len(hs)}",
+                       f"{sum(bool(r['success']) for r in hs)}/{len(hs)}"] if hs else ["—", "—"])
         base = re.sub(r"-(n0|bin|cont|s1n0)$", "", rung)  # a replay-only rung's training is its parent's
         trains = [(t, json.loads(p.read_text())) for t in STAGES if (p := root / f"train_{t}_{base}.json").exists()]
         cells.append("; ".join(f"{x['steps']} steps, {x['train_s'] / 60:.0f} min ({t})" for t, x in trains) or "—")
         cells.append(f"`{' '.join(trains[0][1]['command'].split())}`" if trains else "—")  # one line
-        if any(c != "—" for c in cells[3:3 + len(cols) + len(STAGES)]):  # measured: rollouts or a chunk error
+        if any(c != "—" for c in cells[3:-2]):  # measured: rollouts or a chunk error
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -11,11 +11,12 @@
 #   bash docs/ladder.sh put_back_block & bash docs/ladder.sh swap_blocks &
 # The table: `python diagnostics/ladder.py OUT` (rung, change, stage counts, chunk error, training time, command).
 # Settings (environment): EPISODES [20]  CKPT [data/ckpt/ladder]  OUT [data/eval/ladder]  DATA [data]
-#   HELDOUT [data/heldout]  LOGS [data/logs]
+#   HELDOUT [data/heldout]  LOGS [data/logs]  FULL [1]: the full-task rollouts (0: skip them)
+#   HANDOVER []: also EPISODES rollouts with `dimwam replay --handover HANDOVER` (e.g. decision) into OUT
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-20}; CKPT=${CKPT:-data/ckpt/ladder}; OUT=${OUT:-data/eval/ladder}; DATA=${DATA:-data}
-HELDOUT=${HELDOUT:-data/heldout}; LOGS=${LOGS:-data/logs}
+HELDOUT=${HELDOUT:-data/heldout}; LOGS=${LOGS:-data/logs}; FULL=${FULL:-1}; HANDOVER=${HANDOVER:-}
 task=${1:?usage: docs/ladder.sh TASK [RUNG...]}; shift
 case $task in put_back_block) dir=pbb ;; *) dir=$task ;; esac
 # rung -> `dimwam train` options; each rung changes one thing of the one before it (diagnostics/ladder.py has the words)
@@ -43,7 +44,12 @@ RUNG[wam-act-x0]="${RUNG[wam-act]} --set model.flow.action_prediction=sample"
 RUNG[wam-vid-x0]="${RUNG[wam-act-x0]/--set model.objective.lambda_video=0/--set model.objective.lambda_video=1}"
 RUNG[wam-ctx]="${RUNG[wam-act]/--set train.batch_size=8/--set train.batch_size=4} --set model.objective.full_context=true
   --set model.objective.segments=60"
-ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-act-x0 wam-vid-x0 wam-ctx)
+# wam-act-x0 with DiM-WAM's memory (8 x 12 DHEM and the progress head, the default preset's): the memory rung
+RUNG[wam-mem-x0]="${RUNG[wam-act-x0]/--memory none/}"
+# the same two at half the steps (1,500; a memory step costs ~1.5x a memory-free one on CPU)
+RUNG[wam-mem-x0-1500]="${RUNG[wam-mem-x0]/train.steps=3000/train.steps=1500}"
+RUNG[wam-act-x0-1500]="${RUNG[wam-act-x0]/train.steps=3000/train.steps=1500}"
+ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-act-x0 wam-vid-x0 wam-ctx wam-mem-x0)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
 mkdir -p "$LOGS" "$OUT"
@@ -61,8 +67,14 @@ PY
   printf '\n== %s %s: replay %s\n' "$task" "$r" "$(date -u +%FT%TZ)" >> "$LOGS/ladder_$task.log"
   (
     flock 9  # one replay into OUT at a time (the other task's may be running)
-    OMP_NUM_THREADS=1 dimwam replay "$ck" --task "$task" --episodes "$EPISODES" --workers 1 --out "$OUT" \
-      >> "$LOGS/ladder_$task.log" 2>&1
+    if [ "$FULL" = 1 ]; then
+      OMP_NUM_THREADS=1 dimwam replay "$ck" --task "$task" --episodes "$EPISODES" --workers 1 --out "$OUT" \
+        >> "$LOGS/ladder_$task.log" 2>&1
+    fi
+    if [ -n "$HANDOVER" ]; then
+      OMP_NUM_THREADS=1 dimwam replay "$ck" --task "$task" --episodes "$EPISODES" --workers 1 --out "$OUT" \
+        --handover "$HANDOVER" >> "$LOGS/ladder_$task.log" 2>&1
+    fi
   ) 9> "$LOGS/.ladder_replay.lock"
   if [ -d "$HELDOUT/$dir" ] && [ ! -s "$OUT/chunk_error_${task}_$r.txt" ]; then
     OMP_NUM_THREADS=1 python diagnostics/offline_actions.py "$HELDOUT/$dir" "$ck" --episodes 10 --segments 1000 \

@@ -147,6 +147,16 @@ def test_ladder_table_counts_stages_per_rung_from_the_ladders_files(tmp_path):
     assert "17 min (put_back_block)" in lines["bc"][7] and lines["bc"][8] == "`dimwam train bc`"
     assert lines["bc-flow-j4-n0"][0] == "bc-flow-j4" and lines["bc-flow-j4-n0"][2:4] == ["0/1", "0/1"]
     assert "16 min" in lines["bc-flow-j4-n0"][7]
+    # handover rollouts get their own columns and never count in the full-task stage columns
+    hand = dict(rec, model="bc", task="put_back_block", handover="decision", handover_step=300, stages_done=3)
+    rows += [dict(hand, seed=1_000_000, choice=2, value=2, success=True),
+             dict(hand, seed=1_000_001, choice=1, value=3, success=False, stages_done=2)]
+    (tmp_path / "rollouts.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = ladder.table(tmp_path)
+    assert "handover: right mat" in text.splitlines()[0]
+    lines = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]] for ln in text.splitlines()[2:]}
+    assert lines["bc"][2:9] == ["3/3", "2/3", "1/1", "0.20", "—", "1/2", "1/2"]
+    assert lines["bc-flow-j4-n0"][7:9] == ["—", "—"]
 
 
 def test_ladder_script_refuses_an_unknown_rung_before_running_anything(tmp_path):
