@@ -17,6 +17,43 @@ from safetensors.torch import load_file, save_file
 from pipeline.errors import DimwamError
 
 ENCODER_DIR = "encoder"
+RETRAIN = "train again with `dimwam train DIR --out NEW`"
+REFIT = "refit it with `dimwam encode DIR --force`"
+
+
+def damaged_checkpoint(file: Path, problem: str, remake: str = RETRAIN) -> DimwamError:
+    """The one-line refusal of a checkpoint file that does not load: which file, what is wrong, what to do.
+    `atomic_dir` keeps the previous checkpoint only while a save is under way (CKPT.old between its two
+    renames), so that copy is offered when a save was interrupted there, and retraining otherwise."""
+    ckpt = file.parent
+    old = ckpt.with_name(ckpt.name + ".old")
+    keep = (f"the previous checkpoint is kept in {old} (a save was interrupted): move it to {ckpt}" if old.is_dir()
+            else f"no earlier copy is kept (each save replaces {ckpt}): {remake}")
+    return DimwamError(f"checkpoint file {file} {problem}; {keep}".replace("\n", " "))
+
+
+def read_json(file: Path, lines: bool = False, remake: str = RETRAIN):
+    """An artifact's JSON file (or JSON-lines file, a list), refusing an unreadable one as damaged."""
+    try:
+        text = Path(file).read_text()
+        return [json.loads(ln) for ln in text.splitlines() if ln] if lines else json.loads(text)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise damaged_checkpoint(Path(file), f"cannot be read ({type(exc).__name__}: {exc})", remake) from None
+
+
+def load_weights(model, path: Path, remake: str = RETRAIN) -> None:
+    """Load checkpoint dir `path`'s weights.safetensors into `model`, refusing in one line (`damaged_checkpoint`)
+    a file that does not parse (truncated) or weights that do not fit the model its config.json describes."""
+    file = Path(path) / "weights.safetensors"
+    try:
+        state = load_file(str(file))
+    except Exception as exc:  # noqa: BLE001 - safetensors raises SafetensorError, OSError, ...
+        raise damaged_checkpoint(file, f"cannot be read ({type(exc).__name__}: {exc})", remake) from None
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1].strip()[:160]
+        raise damaged_checkpoint(file, f"does not match the model config.json describes ({first})", remake) from None
 
 
 def atomic_dir(final: Path):
@@ -59,10 +96,13 @@ def load_encoder(path: Path):
     if not cfg_file.exists() or not weights.exists():
         raise DimwamError(f"{path} is not a fitted encoder (needs config.json and weights.safetensors); "
                           "run `dimwam encode DIR` to fit one")
-    meta = json.loads(cfg_file.read_text())
-    c = meta["config"]
-    model = ImageAutoencoder(EncoderConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()}))
-    model.load_state_dict(load_file(str(weights)))
+    meta = read_json(cfg_file, remake=REFIT)
+    try:
+        c = meta["config"]
+        model = ImageAutoencoder(EncoderConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()}))
+    except (DimwamError, TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise damaged_checkpoint(cfg_file, f"does not describe an encoder ({type(exc).__name__}: {exc})", REFIT) from None
+    load_weights(model, path, REFIT)
     model.freeze()
     if model.encoder_id != meta["encoder_id"]:
         raise DimwamError(f"{path}: weights do not match the recorded encoder id; the encoder is damaged, refit it")

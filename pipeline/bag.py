@@ -27,6 +27,7 @@ import json
 import os
 import re
 import shutil
+from collections import Counter
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, NamedTuple, Sequence
 
@@ -178,10 +179,49 @@ def is_partial(path: str | os.PathLike) -> bool:
     return p.name.endswith(PARTIAL_SUFFIX) or p.parent.name.endswith(PARTIAL_SUFFIX)
 
 
-def is_complete_bag(path: str | os.PathLike) -> bool:
-    """A finished rosbag2 directory: metadata.yaml present and not under a `.partial` name."""
+def _expected_topics(metadata_yaml: Path) -> dict[str, int]:
+    """topic -> message count, as metadata.yaml records them."""
+    info = (YAML(typ="safe").load(metadata_yaml.read_text("utf8")) or {}).get("rosbag2_bagfile_information") or {}
+    return {t["topic_metadata"]["name"]: int(t["message_count"]) for t in info.get("topics_with_message_count") or []}
+
+
+def bag_problem(path: str | os.PathLike, deep: bool = False) -> str | None:
+    """Why `path` is not a complete bag (a phrase), or None. Complete: a rosbag2 directory, not `.partial`,
+    whose MCAP file has its summary and footer (the mcap library reads them from the end: a truncated file has
+    none) with a channel for every topic metadata.yaml lists. With `deep`, every chunk also decompresses and
+    every topic holds the messages metadata.yaml counts. (rosbags writes no chunk CRCs, so a flipped byte inside
+    a chunk is found only when it breaks the zstd frame or the record structure.)"""
+    from mcap.reader import make_reader
+
     p = Path(path)
-    return p.is_dir() and (p / "metadata.yaml").is_file() and not is_partial(p)
+    if is_partial(p):
+        return "is half-written (.partial)"
+    if not p.is_dir() or not (p / "metadata.yaml").is_file():
+        return "is missing (no metadata.yaml)"
+    mcaps = sorted(p.glob("*.mcap"))
+    if len(mcaps) != 1:
+        return f"has {len(mcaps)} .mcap files, not 1"
+    try:
+        expected = _expected_topics(p / "metadata.yaml")
+        with open(mcaps[0], "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            summary = reader.get_summary()
+            if summary is None:
+                return f"has no MCAP summary ({mcaps[0].name} is truncated)"
+            if missing := sorted(set(expected) - {c.topic for c in summary.channels.values()}):
+                return f"lacks topics {missing}"
+            if deep:
+                counts = Counter(channel.topic for _, channel, _ in reader.iter_messages())
+                if wrong := {t: counts[t] for t, n in expected.items() if counts[t] != n}:
+                    return f"holds {wrong} messages where metadata.yaml counts {({t: expected[t] for t in wrong})}"
+    except Exception as exc:  # noqa: BLE001 - mcap and ruamel raise many types for a damaged file
+        return f"is damaged ({type(exc).__name__}: {exc})".replace("\n", " ")[:200]
+    return None
+
+
+def is_complete_bag(path: str | os.PathLike) -> bool:
+    """A finished bag (`bag_problem` finds nothing): metadata.yaml, not `.partial`, an MCAP file with its summary."""
+    return bag_problem(path) is None
 
 
 def find_bags(root: str | os.PathLike) -> list[Path]:

@@ -74,6 +74,7 @@ def open_output(out: Path, tasks: list[str], env_config: dict, resume: bool, bal
     try:
         if resume and store_path.exists():
             store = EpisodeStore.open(store_path, mode="a")
+            store.require_intact()  # appending would read a damaged last chunk; repair first
             a = store.attrs
             if a.get("tasks") != tasks or a.get("env_config") != env_config:
                 raise DimwamError(f"--resume: {store_path} holds tasks {a.get('tasks')} with env config "

@@ -36,6 +36,9 @@ def open_stores(paths, need_latents: bool = True) -> list[EpisodeStore]:
         s = EpisodeStore.open(sp)
         if s.n_episodes == 0:
             raise DimwamError(f"{sp} holds no episodes; collect some with `dimwam collect`")
+        s.require_intact()  # a missing chunk is refused here, not read as zeros (a stat per chunk)
+        if need_latents and (stale := s.stale(LATENT)):
+            raise DimwamError(f"{sp}: the latents of repaired episodes {stale} are stale; run `dimwam encode {p}`")
         if need_latents and not s.has(LATENT):
             raise DimwamError(f"{sp} has no latents; run `dimwam encode {p}` first")
         stores.append(s)

@@ -36,10 +36,11 @@ import os
 import re
 from collections import Counter
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping, NamedTuple
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from pipeline.jsonio import json_default
 from pipeline.errors import StoreError
@@ -49,13 +50,28 @@ FORMAT = "dimwam-episodes"
 STEP, FRAME = "step", "frame"  # the two time bases
 FRAME_STEP = "frame_step"  # frame key linking the time bases
 LATENT = "latent"  # the derived frame key `dimwam encode` writes
-RESERVED_ATTRS = ("format", "schema_version", "derived", "expected_keys")
+RESERVED_ATTRS = ("format", "schema_version", "derived", "expected_keys", "repairing")
 
 STEP_CHUNK = 2048  # rows; step arrays are a few floats wide (~60 KB per chunk for joint_pos)
 FRAME_CHUNK = 64  # rows; ~3 MB raw per chunk for one 128x128 RGB camera
 META_CHUNK = 256  # episodes; appending rewrites the last chunk, and info JSONs are ~1 KB each
 _KEY_RE = re.compile(r"^[A-Za-z0-9_]+$")
 _META = ("seed", "success", "info")
+# Every array's chunks end in a CRC-32C of their compressed bytes (zarr v3's `crc32c` codec), so a flipped byte
+# fails on read instead of decoding to other numbers; zstd level 0 is zarr's default, as before the checksums.
+CODECS = {"compressors": (ZstdCodec(level=0), Crc32cCodec())}
+# zarr skips writing a chunk that is all fill value and reads a missing one as fill; here every chunk is
+# written, so a missing chunk file is damage, never data.
+_ZARR_CONFIG = {"array.write_empty_chunks": True}
+
+
+class Damage(NamedTuple):
+    """One chunk the committed rows need that is missing or does not decode."""
+
+    array: str  # "data/action", "meta/seed", ...
+    chunk: str  # its key inside the array, e.g. "c/3/0"
+    problem: str  # "missing" or "corrupt (<the decoder's complaint>)"
+    episodes: tuple[int, int]  # first and last committed episode with rows in it
 
 
 _json_default = json_default
@@ -79,7 +95,8 @@ class EpisodeStore:
         self.path = path
         self.mode = mode
         self._arrays: dict[str, zarr.Array] = {}
-        self._load()
+        with zarr.config.set(_ZARR_CONFIG):  # the arrays opened here write every chunk (see _ZARR_CONFIG)
+            self._load()
 
     @classmethod
     def create(
@@ -103,14 +120,15 @@ class EpisodeStore:
             expected = {STEP: sorted(step_keys or []), FRAME: sorted(frame_keys or [])}
             for k in expected[STEP] + expected[FRAME]:
                 cls._check_key(k)
-        g = zarr.open_group(p, mode="w", zarr_format=3)
-        meta = g.create_group("meta")
-        g.create_group("data")
-        for name in ("episode_ends", "frame_ends"):
-            meta.create_array(name, shape=(0,), dtype="i8", chunks=(META_CHUNK,), fill_value=-1)
-        meta.create_array("seed", shape=(0,), dtype="i8", chunks=(META_CHUNK,), fill_value=-1)
-        meta.create_array("success", shape=(0,), dtype=bool, chunks=(META_CHUNK,), fill_value=False)
-        meta.create_array("info", shape=(0,), dtype=str, chunks=(META_CHUNK,))
+        with zarr.config.set(_ZARR_CONFIG):
+            g = zarr.open_group(p, mode="w", zarr_format=3)
+            meta = g.create_group("meta")
+            g.create_group("data")
+            for name in ("episode_ends", "frame_ends"):
+                meta.create_array(name, shape=(0,), dtype="i8", chunks=(META_CHUNK,), fill_value=-1, **CODECS)
+            meta.create_array("seed", shape=(0,), dtype="i8", chunks=(META_CHUNK,), fill_value=-1, **CODECS)
+            meta.create_array("success", shape=(0,), dtype=bool, chunks=(META_CHUNK,), fill_value=False, **CODECS)
+            meta.create_array("info", shape=(0,), dtype=str, chunks=(META_CHUNK,), **CODECS)
         # schema_version last: a crash during create leaves something `open` refuses, not a broken dataset.
         g.attrs.put({**user, "format": FORMAT, "schema_version": SCHEMA_VERSION, "derived": {},
                      "expected_keys": expected})
@@ -127,7 +145,8 @@ class EpisodeStore:
         if not (p / "zarr.json").is_file():
             raise StoreError(f"{p} is not a zarr v3 store (no zarr.json); point at a dataset made by `dimwam collect`")
         try:
-            g = zarr.open_group(p, mode="r" if mode == "r" else "r+", zarr_format=3)
+            with zarr.config.set(_ZARR_CONFIG):
+                g = zarr.open_group(p, mode="r" if mode == "r" else "r+", zarr_format=3)
             attrs = dict(g.attrs)
         except Exception as exc:  # noqa: BLE001 - zarr raises many types for a damaged store
             raise StoreError(f"{p} is not a readable zarr v3 group ({type(exc).__name__}: {exc})".replace("\n", " ")) from None
@@ -159,12 +178,16 @@ class EpisodeStore:
                 raise StoreError(f"{self.path}: data/{key} has no valid time_base attr; the dataset is damaged, re-create it")
             self._arrays[f"data/{key}"] = arr
             self._time_base[key] = tb
-        ends = self._arrays["meta/episode_ends"][:]
-        n = len(ends)
+        self._ends = self._frame_ends = np.zeros(0, np.int64)  # until read: chunk checks below need them
+        self._repairing = set(self._g.attrs.get("repairing") or [])
+        n = self._arrays["meta/episode_ends"].shape[0]
+        if n and (n - 1) % META_CHUNK == 0 and self._chunk_damage("meta/episode_ends", (n - 1) // META_CHUNK, False):
+            n -= 1  # a kill between the resize and the write of a commit entry that starts a new chunk
+        ends = self._rows("meta/episode_ends", 0, n)
         if n and ends[-1] < 0:  # a kill between the resize and the write of the commit entry
             n -= 1
         self._ends = np.asarray(ends[:n], dtype=np.int64)
-        self._frame_ends = np.asarray(self._arrays["meta/frame_ends"][:n], dtype=np.int64)
+        self._frame_ends = np.asarray(self._rows("meta/frame_ends", 0, n), dtype=np.int64)
 
     @staticmethod
     def _check_key(key: str) -> None:
@@ -224,7 +247,7 @@ class EpisodeStore:
         arr = self._arrays[f"data/{key}"]
         if tb == STEP:
             return arr.shape[0] >= self.n_steps
-        if arr.attrs.get("derived") and key not in self._derived():
+        if arr.attrs.get("derived") and (key not in self._derived() or self.stale(key)):
             return False
         return arr.shape[0] >= self.n_frames
 
@@ -257,28 +280,29 @@ class EpisodeStore:
         if self._time_base.get(key) == FRAME and not self.has(key):
             raise StoreError(f"{self.path}: {key} does not cover all frames; run `dimwam encode` again")
         s, e, _ = slice(start, stop).indices(end)
-        return self.array(key)[s:e]
+        self.array(key)  # (refuses an unknown key)
+        return self._rows(f"data/{key}", s, e)
 
     def episode(self, i: int) -> dict[str, Any]:
         """All step and (complete) frame arrays of episode `i`, plus `info` (a dict)."""
         ss, fs = self.step_slice(i), self.frame_slice(i)
-        out: dict[str, Any] = {k: self._arrays[f"data/{k}"][ss] for k in self.step_keys}
-        out.update({k: self._arrays[f"data/{k}"][fs] for k in self.frame_keys})
+        out: dict[str, Any] = {k: self._rows(f"data/{k}", ss.start, ss.stop) for k in self.step_keys}
+        out.update({k: self._rows(f"data/{k}", fs.start, fs.stop) for k in self.frame_keys})
         j = self._episode_index(i)
-        out["info"] = json.loads(self._arrays["meta/info"][j : j + 1][0])
+        out["info"] = json.loads(self._rows("meta/info", j, j + 1)[0])
         return out
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         return (self.episode(i) for i in range(self.n_episodes))
 
     def infos(self) -> list[dict[str, Any]]:
-        return [json.loads(s) for s in self._arrays["meta/info"][: self.n_episodes]] if self.n_episodes else []
+        return [json.loads(s) for s in self._rows("meta/info", 0, self.n_episodes)] if self.n_episodes else []
 
     def seeds(self) -> np.ndarray:
-        return np.asarray(self._arrays["meta/seed"][: self.n_episodes], dtype=np.int64)
+        return np.asarray(self._rows("meta/seed", 0, self.n_episodes), dtype=np.int64)
 
     def successes(self) -> np.ndarray:
-        return np.asarray(self._arrays["meta/success"][: self.n_episodes], dtype=bool)
+        return np.asarray(self._rows("meta/success", 0, self.n_episodes), dtype=bool)
 
     # -- appending -------------------------------------------------------------------------------------
 
@@ -374,7 +398,8 @@ class EpisodeStore:
         rows = STEP_CHUNK if tb == STEP else FRAME_CHUNK
         arr = self._g["data"].create_array(
             key, shape=(0, *like.shape[1:]), dtype=like.dtype, chunks=(rows, *like.shape[1:]),
-            attributes={"time_base": tb, "derived": derived}, overwrite=True,
+            attributes={"time_base": tb, "derived": derived}, overwrite=True, config={"write_empty_chunks": True},
+            **CODECS,
         )
         self._arrays[f"data/{key}"] = arr
         self._time_base[key] = tb
@@ -451,11 +476,119 @@ class EpisodeStore:
         derived[key] = attrs_update
         self._g.attrs.put({**root, **attrs_update, "derived": derived})  # the commit
 
+    # -- integrity: every chunk the committed rows need exists and decodes ------------------------------
+
+    def _chunk_key(self, name: str, i: int) -> str:
+        """The key of the i-th row chunk of array `name` (every array has one chunk across its other axes)."""
+        arr = self._arrays[name]
+        return arr.metadata.encode_chunk_key((i,) + (0,) * (arr.ndim - 1))
+
+    def _committed_rows(self, name: str) -> int:
+        if name.startswith("data/"):
+            return self.n_steps if self._time_base[name[5:]] == STEP else self.n_frames
+        return self.n_episodes
+
+    def _episodes_of(self, name: str, lo: int, hi: int) -> tuple[int, int]:
+        """First and last committed episode with rows in [lo, hi) of array `name`."""
+        if not name.startswith("data/"):
+            return lo, max(lo, hi - 1)
+        ends = self._ends if self._time_base[name[5:]] == STEP else self._frame_ends
+        first, last = np.searchsorted(ends, [lo, max(lo, hi - 1)], side="right")
+        return int(min(first, len(ends) - 1)), int(min(last, len(ends) - 1))
+
+    def _chunk_damage(self, name: str, i: int, deep: bool, rows: int | None = None) -> Damage | None:
+        """Chunk i of `name` if it is missing (a stat) or, with `deep`, does not decode; else None."""
+        arr = self._arrays[name]
+        c = arr.chunks[0]
+        lo, hi = i * c, min((i + 1) * c, arr.shape[0] if rows is None else rows)
+        key = self._chunk_key(name, i)
+        problem = None
+        if not (self.path / name / key).is_file():
+            problem = "missing"
+        elif deep:
+            try:
+                arr[lo:hi]
+            except Exception as exc:  # noqa: BLE001 - each codec raises its own type for bad bytes
+                problem = f"corrupt ({type(exc).__name__}: {exc})".replace("\n", " ")[:160]
+        return None if problem is None else Damage(name, key, problem, self._episodes_of(name, lo, hi))
+
+    def refusal(self, d: Damage) -> str:
+        """The one-line message for damage `d`: what is broken, whose episodes, and the command that repairs it."""
+        a, b = d.episodes
+        eps = f"episode {a}" if a == b else f"episodes {a}-{b}"
+        out = self.path.parent
+        if d.array.startswith("meta/"):
+            fix = "the commit record cannot be re-collected; re-create the dataset with `dimwam collect`"
+        elif self._arrays[d.array].attrs.get("derived"):
+            fix = f"run `dimwam collect --repair {out}` and then `dimwam encode {out}`"
+        else:
+            fix = f"run `dimwam collect --repair {out}` to re-collect them"
+        return f"{self.path}: {d.array} chunk {d.chunk} is {d.problem} ({eps}); {fix}"
+
+    def _rows(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Rows [start, stop) of array `name`, refusing (StoreError, one line) a missing or undecodable chunk
+        instead of returning zarr's fill value or its codec's traceback."""
+        arr = self._arrays[name]
+        if stop <= start:
+            return arr[start:stop]
+        if name.startswith("data/") and self._repairing:
+            a, b = self._episodes_of(name, start, stop)
+            if pending := sorted(self._repairing & set(range(a, b + 1))):
+                raise StoreError(f"{self.path}: episodes {pending} are being repaired (an interrupted "
+                                 f"`dimwam collect --repair`); run `dimwam collect --repair {self.path.parent}` to finish")
+        chunks = range(start // arr.chunks[0], (stop - 1) // arr.chunks[0] + 1)
+        for i in chunks:
+            if d := self._chunk_damage(name, i, deep=False):
+                raise StoreError(self.refusal(d))
+        try:
+            return arr[start:stop]
+        except Exception:  # noqa: BLE001 - find the chunk that does not decode, and name it
+            for i in chunks:
+                if d := self._chunk_damage(name, i, deep=True):
+                    raise StoreError(self.refusal(d)) from None
+            raise
+
+    def damage(self, deep: bool = False) -> list[Damage]:
+        """Every chunk the committed rows need that is missing (a listing) or, with `deep`, does not decode.
+        Derived arrays that are not committed (absent, or stale after a repair) need none."""
+        found = []
+        for name, arr in sorted(self._arrays.items()):
+            if name.startswith("data/") and not self.has(name[5:]):
+                continue
+            rows = self._committed_rows(name)
+            if arr.shape[0] < rows:  # `verify` reports the short array
+                continue
+            for i in range(-(-rows // arr.chunks[0])):
+                if d := self._chunk_damage(name, i, deep, rows):
+                    found.append(d)
+        return found
+
+    def require_intact(self) -> None:
+        """Refuse (StoreError, one line) a store with a missing chunk or an unfinished repair; a stat per chunk."""
+        if self._repairing:
+            raise StoreError(f"{self.path}: episodes {sorted(self._repairing)} are being repaired (an interrupted "
+                             f"`dimwam collect --repair`); run `dimwam collect --repair {self.path.parent}` to finish")
+        if found := self.damage():
+            more = f" (and {len(found) - 1} more damaged chunks: `dimwam info` lists them)" if len(found) > 1 else ""
+            raise StoreError(self.refusal(found[0]) + more)
+
+    @property
+    def unchecked_arrays(self) -> list[str]:
+        """Arrays written without the crc32c checksum codec (by a dimwam before it; `dimwam collect --repair`
+        rewrites them with it)."""
+        return sorted(n for n, a in self._arrays.items() if not any(isinstance(c, Crc32cCodec) for c in a.compressors))
+
+    def stale(self, key: str) -> list[int]:
+        """Episodes whose rows of derived array `key` must be recomputed (set by a repair; `dimwam encode`)."""
+        return list((self._derived().get(key) or {}).get("stale") or [])
+
     # -- checks and summary ----------------------------------------------------------------------------
 
-    def verify(self, bags_dir: str | os.PathLike | None = None) -> list[str]:
-        """Problems with the committed episodes (empty if none); with `bags_dir`, also that each episode's
-        bag (`info["bag"]`, relative to bags_dir) exists and is complete."""
+    def verify(self, bags_dir: str | os.PathLike | None = None, deep: bool = False) -> list[str]:
+        """Problems with the committed episodes (empty if none): the commit record, every chunk the committed
+        rows need (present: a listing; with `deep`, also decoded), an unfinished repair; with `bags_dir`, also
+        that each episode's bag (`info["bag"]`, relative to bags_dir) is complete (`bag_problem`; decoded with
+        `deep`)."""
         problems: list[str] = []
         e, s, f = self.n_episodes, self.n_steps, self.n_frames
         ends, fends = self._ends, self._frame_ends
@@ -476,14 +609,21 @@ class EpisodeStore:
                 problems.append(f"data/{key} has {arr.shape[0]} rows for {need} committed {tb}s; {fix}")
         if problems:
             return problems
-        if f and FRAME_STEP in self._time_base:
-            fstep = self._arrays[f"data/{FRAME_STEP}"][:f]
+        if self._repairing:
+            problems.append(f"episodes {sorted(self._repairing)} are being repaired (an interrupted `dimwam collect "
+                            f"--repair`); run `dimwam collect --repair {self.path.parent}` to finish")
+        damaged = self.damage(deep)
+        problems += [self.refusal(d) for d in damaged]
+        if any(d.array.startswith("meta/") for d in damaged):
+            return problems  # no episode can be named
+        if f and FRAME_STEP in self._time_base and not any(d.array == f"data/{FRAME_STEP}" for d in damaged):
+            fstep = self._rows(f"data/{FRAME_STEP}", 0, f)
             for i in range(e):
                 fs, ss = self.frame_slice(i), self.step_slice(i)
                 x = fstep[fs]
                 if len(x) and (x.min() < 0 or x.max() >= ss.stop - ss.start or np.any(np.diff(x) <= 0)):
                     problems.append(f"episode {i}: frame_step outside [0, {ss.stop - ss.start}) or not increasing")
-        elif f:
+        elif f and FRAME_STEP not in self._time_base:
             problems.append(f"{f} frames but no data/{FRAME_STEP}")
         try:
             infos = self.infos()
@@ -494,18 +634,24 @@ class EpisodeStore:
             if info.get("seed") != seeds[i] or info.get("success") != succ[i]:
                 problems.append(f"episode {i}: info seed/success disagree with meta/seed, meta/success")
         if bags_dir is not None:
-            from pipeline.bag import is_complete_bag  # lazy: the store itself needs no ROS tooling
-
-            root = Path(bags_dir)
-            for i, info in enumerate(infos):
-                if not info.get("bag"):
-                    problems.append(f"episode {i}: info has no 'bag' name")
-                elif not is_complete_bag(root / info["bag"]):
-                    problems.append(f"episode {i}: bag {root / info['bag']} is missing or incomplete")
+            problems += [f"episode {i}: {problem}" for i, problem in self.bag_problems(bags_dir, deep, infos).items()]
         return problems
 
-    def summary(self, bags_dir: str | os.PathLike | None = None) -> dict[str, Any]:
-        """What the dataset holds, for `dimwam` status output and tests."""
+    def bag_problems(self, bags_dir: str | os.PathLike, deep: bool = False,
+                     infos: list[dict] | None = None) -> dict[int, str]:
+        """Episode -> what is wrong with its bag under `bags_dir` (`pipeline.bag.bag_problem`), for those with one."""
+        from pipeline.bag import bag_problem  # lazy: the store itself needs no ROS tooling
+
+        root, out = Path(bags_dir), {}
+        for i, info in enumerate(self.infos() if infos is None else infos):
+            if not info.get("bag"):
+                out[i] = "info has no 'bag' name"
+            elif problem := bag_problem(root / info["bag"], deep):
+                out[i] = f"bag {root / info['bag']} {problem}; run `dimwam collect --repair {root.parent}` to re-collect it"
+        return out
+
+    def summary(self, bags_dir: str | os.PathLike | None = None, deep: bool = False) -> dict[str, Any]:
+        """What the dataset holds, for `dimwam` status output and tests (`deep`: see `verify`)."""
         attrs, infos, succ = self.attrs, self.infos(), self.successes()
         tasks = Counter(str(info.get("task", attrs.get("task", "?"))) for info in infos)
         cameras = attrs.get("cameras") or [k[len("image_"):] for k in self.frame_keys if k.startswith("image_")]
@@ -526,7 +672,9 @@ class EpisodeStore:
             "cameras": list(cameras),
             "has_latents": has_latents,
             "encoder_id": attrs.get("encoder_id") if has_latents else None,
-            "problems": self.verify(bags_dir),
+            "stale_latents": self.stale(LATENT),
+            "unchecked_arrays": self.unchecked_arrays,
+            "problems": self.verify(bags_dir, deep),
         }
 
     def __repr__(self) -> str:

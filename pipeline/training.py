@@ -27,10 +27,10 @@ from typing import Callable
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from dimwam.config import config_from_dict, config_to_dict
-from pipeline.artifacts import atomic_dir
+from pipeline.artifacts import atomic_dir, damaged_checkpoint, load_weights, read_json
 from pipeline.dataset import Episode, action_bounds
 from pipeline.errors import DimwamError
 from pipeline.lock import LOCK_NAME, exclusive
@@ -146,11 +146,24 @@ def read_checkpoint_config(path: Path) -> dict:
     if not (Path(path) / "weights.safetensors").exists() or not cfg_file.exists():
         raise DimwamError(f"{path} is not a checkpoint (needs weights.safetensors and config.json); "
                           "train one with `dimwam train DIR --out CKPT`")
-    cfg = json.loads(cfg_file.read_text())
+    cfg = read_json(cfg_file)
+    if not isinstance(cfg, dict) or not all(k in cfg for k in ("preset", "run", "step")):
+        raise damaged_checkpoint(cfg_file, "lacks the preset, run or step entries")
     if cfg.get("schema_version", 0) > CKPT_SCHEMA:
         raise DimwamError(f"{path} was written by a newer dimwam (checkpoint schema {cfg['schema_version']} > "
                           f"{CKPT_SCHEMA}); upgrade dimwam")
     return cfg
+
+
+def checkpoint_run(path: Path, preset_cls) -> tuple:
+    """(preset, RunInfo, step) recorded in checkpoint `path`'s config.json; a config that does not parse into
+    them is refused as damaged (one line)."""
+    cfg = read_checkpoint_config(path)
+    try:
+        return config_from_dict(preset_cls, cfg["preset"]), RunInfo(**cfg["run"]), int(cfg["step"])
+    except (DimwamError, TypeError, KeyError, ValueError) as exc:
+        raise damaged_checkpoint(Path(path) / "config.json",
+                                 f"does not describe a model ({type(exc).__name__}: {exc})") from None
 
 
 def build_model(cfg):
@@ -169,11 +182,10 @@ def load_model(path: Path, device: str = "cpu"):
     """(model, preset, run info, step) from a checkpoint directory."""
     from dimwam.config import Preset
 
-    cfg = read_checkpoint_config(path)
-    preset = config_from_dict(Preset, cfg["preset"])
+    preset, run, step = checkpoint_run(path, Preset)
     model = build_model(preset.model)
-    model.load_state_dict(load_file(str(Path(path) / "weights.safetensors")))
-    return model.to(device).eval(), preset, RunInfo(**cfg["run"]), int(cfg["step"])
+    load_weights(model, path)
+    return model.to(device).eval(), preset, run, step
 
 
 def _dist():
@@ -219,22 +231,24 @@ def _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step,
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     start, metrics = 0, []
     if resume and (out / "weights.safetensors").exists():
-        cfg = read_checkpoint_config(out)
+        then_preset, then_run, _ = checkpoint_run(out, type(preset))
         def as_json(p):
             return json.loads(json.dumps(config_to_dict(p)))
 
         # the recorded preset goes through the dataclasses: a field added since (at its default) is no difference
-        then = {"preset": as_json(config_from_dict(type(preset), cfg["preset"])), "encoder_id": cfg["run"]["encoder_id"],
-                "datasets": sorted(cfg["run"]["datasets"])}
+        then = {"preset": as_json(then_preset), "encoder_id": then_run.encoder_id, "datasets": sorted(then_run.datasets)}
         now = {"preset": as_json(preset), "encoder_id": run.encoder_id, "datasets": sorted(run.datasets)}
         if then != now:
             raise DimwamError(f"--resume: {out} was trained with other settings ({config_difference(then, now)}); "
                               "resume with the same options (--preset, --memory, --set) or train into a new --out")
-        model.load_state_dict(load_file(str(out / "weights.safetensors")))
-        state = torch.load(out / "state.pt", weights_only=False)
-        opt.load_state_dict(state["optimizer"])
-        start = int(state["step"])
-        metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
+        load_weights(model, out)
+        try:
+            state = torch.load(out / "state.pt", weights_only=False)
+            opt.load_state_dict(state["optimizer"])
+            start = int(state["step"])
+        except Exception as exc:  # noqa: BLE001 - torch.load raises many types for a damaged file
+            raise damaged_checkpoint(out / "state.pt", f"cannot be read ({type(exc).__name__}: {exc})") from None
+        metrics = read_json(out / "metrics.jsonl", lines=True)
     elif out.exists() and any(out.iterdir()) and not resume:
         raise DimwamError(f"{out} exists and is not empty; pass --resume to continue it or choose another --out")
     model.to(dev)

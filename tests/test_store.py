@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zarr
 
+from pipeline.bag import BagWriter
 from pipeline.errors import DimwamError, StoreError
 from pipeline.store import SCHEMA_VERSION, EpisodeStore
 
@@ -127,8 +128,8 @@ def test_verify_with_bags_dir(store, tmp_path):
         append(store, i)
     bags = tmp_path / "bags"
     for i in (0, 2):
-        (bags / f"ep_{i:06d}").mkdir(parents=True)
-        (bags / f"ep_{i:06d}" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+        with BagWriter(bags / f"ep_{i:06d}", {"seed": 1000 + i}) as bag:
+            bag.write_string("/task/stage", 0, "reach")
     (bags / "ep_000001.partial" / "ep_000001").mkdir(parents=True)  # a half-written bag does not count
     problems = store.verify(bags_dir=bags)
     assert len(problems) == 1 and "episode 1" in problems[0]
