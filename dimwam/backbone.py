@@ -17,15 +17,17 @@ queries: clean keys; noisy queries of segment s: clean keys, segment s's noisy t
 same attention at a fraction of the cost; tests check the two agree.
 
 Shape key: B batch, S segments, V cameras, C latent channels, h x w one camera's latent, p patch, Lv video tokens
-per frame = V (h/p)(w/p), J actions per segment, A action dim, L tokens, D width, H heads, E head dim,
-T instruction tokens, M memory tokens, X keys (prefix + L + M).
+per frame = V (h/p)(w/p), J actions per segment, Jh = J x action_horizon noisy actions per segment, A action dim,
+L tokens, D width, H heads, E head dim, T instruction tokens, M memory tokens, X keys (prefix + L + M).
 
 Design choices (where LingBot-VA or the paper leave it open, or the CPU forces it):
 - Cameras sit side by side along the latent width before patchifying, as LingBot-VA concatenates its camera
   latents; RoPE coordinates are (frame, row, column) with column running across cameras.
 - Action j of segment k is placed at frame coordinate (k - 1) + (j + 1)/(J + 1), row = column = -1: between
   the frame it starts from and the frame it leads to (wam.py: segment k's actions lead from frame k-1 to k).
-  LingBot-VA uses the same fractional offsets and -1 spatial ids.
+  LingBot-VA uses the same fractional offsets and -1 spatial ids. With an action horizon H > 1, action
+  j = m J + r (r < J) of a noisy chunk is at the coordinate it would have in segment k + m: (k + m - 1) +
+  (r + 1)/(J + 1), continuing past the frame.
 - Memory tokens get row = column = -1 and their frame coordinate from MemoryReader (eq:slot_temporal_coordinate).
 - Instruction conditioning: no pretrained text encoder can be downloaded here, so words are hashed (crc32) into
   a small learned vocabulary, embedded with learned positions and a 2-layer MLP; blocks cross-attend to them.
@@ -60,6 +62,9 @@ class BackboneConfig:
     patch: int = 4  # p: 4x4 latent patches, 4 tokens per camera at 64 px; LingBot-VA's 2x2 costs 2x per segment here
     action_dim: int = 8  # A: 7 absolute joint positions + gripper (docs/design.md, "Tasks")
     actions_per_segment: int = 4  # J: 4 actions per latent frame, as LingBot-VA
+    # H: segments of actions each segment's noisy action tokens carry (J H of them: the J leading to its frame,
+    # then the next J (H - 1)); 1 = LingBot-VA's recipe, > 1 a longer chunk (not LingBot-VA's; dimwam/wam.py)
+    action_horizon: int = 1
     window: int = observation.WINDOW  # W: segments of local context a token can see, its own included (paper: 30)
     text_vocab: int = 1024  # hashed word vocabulary of the instruction embedding
     text_len: int = 32  # instruction tokens kept (BOS + words), longer instructions are truncated
@@ -68,7 +73,8 @@ class BackboneConfig:
 
     def __post_init__(self):
         for name in ("d_model", "layers", "heads", "ffn_mult", "latent_channels", "latent_size", "cameras",
-                     "patch", "action_dim", "actions_per_segment", "window", "text_len", "freq_dim"):
+                     "patch", "action_dim", "actions_per_segment", "action_horizon", "window", "text_len",
+                     "freq_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.d_model % self.heads:
@@ -85,6 +91,11 @@ class BackboneConfig:
     @property
     def head_dim(self) -> int:
         return self.d_model // self.heads
+
+    @property
+    def chunk_actions(self) -> int:
+        """Jh = J x action_horizon: noisy action tokens per segment (the predicted chunk); the clean (executed) ones stay J."""
+        return self.actions_per_segment * self.action_horizon
 
     @property
     def tokens_per_frame(self) -> int:
@@ -366,13 +377,17 @@ class Backbone(nn.Module):
         pos = torch.stack([f, rows.expand(B, S, -1), cols.expand(B, S, -1)], dim=-1)  # (B, S, Lv, 3)
         return pos.reshape(B, S * P * Q, 3)  # (B, S Lv, 3)
 
-    def _positions_action(self, frame):
-        """frame (B, S) float, the segment's frame index k -> (B, S J, 3) at (k - 1 + (j+1)/(J+1), -1, -1)."""
+    def _positions_action(self, frame, n: int | None = None):
+        """frame (B, S) float, the segment's frame index k -> (B, S n, 3) for n actions per segment (default J) at
+        (k - 1 + m + (r+1)/(J+1), -1, -1) for action j = m J + r: past J, where segment k + m would place it."""
         J = self.cfg.actions_per_segment
+        n = J if n is None else n
         offs = (torch.arange(J, device=frame.device).float() + 1) / (J + 1)  # (J,)
-        f = frame[:, :, None].float() - 1 + offs  # (B, S, J)
+        m = torch.arange(-(-n // J), device=frame.device).float()  # segments the n actions reach into
+        offs = (m[:, None] + offs).flatten()[:n]  # (n,); m = 0 adds exactly 0: J actions are placed as before
+        f = frame[:, :, None].float() - 1 + offs  # (B, S, n)
         neg = torch.full_like(f, -1.0)
-        return torch.stack([f, neg, neg], dim=-1).flatten(1, 2)  # (B, S J, 3)
+        return torch.stack([f, neg, neg], dim=-1).flatten(1, 2)  # (B, S n, 3)
 
     def video_tokens(self, latents, sigma, frame, segment, noisy: bool) -> Tokens:
         """latents (B, S, V, C, h, w), sigma (B, S) noise level per frame, frame (B, S) RoPE frame coordinate,
@@ -387,12 +402,13 @@ class Backbone(nn.Module):
                       torch.full((n,), noisy, dtype=torch.bool, device=x.device))
 
     def action_tokens(self, actions, sigma, frame, segment, noisy: bool) -> Tokens:
-        """actions (B, S, J, A) normalised, sigma (B, S), frame (B, S), segment (S,) -> Tokens of S J tokens."""
+        """actions (B, S, n, A) normalised (n = J clean, or Jh noisy), sigma (B, S), frame (B, S), segment (S,)
+        -> Tokens of S n tokens."""
         B, S, J, _ = actions.shape
         x = self.action_embed(actions).flatten(1, 2)  # (B, S J, D)
         temb, mod = self.time_action(sigma)  # (B, S, D), (B, S, 6, D)
         n = S * J
-        return Tokens(x, temb.repeat_interleave(J, 1), mod.repeat_interleave(J, 1), self._positions_action(frame),
+        return Tokens(x, temb.repeat_interleave(J, 1), mod.repeat_interleave(J, 1), self._positions_action(frame, J),
                       segment.repeat_interleave(J), torch.ones(n, dtype=torch.bool, device=x.device),
                       torch.full((n,), noisy, dtype=torch.bool, device=x.device))
 
@@ -455,6 +471,6 @@ class Backbone(nn.Module):
         return self.unpatchify(out)  # (B, S, V, C, h, w)
 
     def action_head(self, hidden):
-        """hidden (B, S J, D) of action tokens -> velocity (B, S, J, A)."""
+        """hidden (B, S Jh, D) of noisy action tokens -> velocity (B, S, Jh, A)."""
         B = hidden.shape[0]
-        return self.action_out(hidden).reshape(B, -1, self.cfg.actions_per_segment, self.cfg.action_dim)  # (B, S, J, A)
+        return self.action_out(hidden).reshape(B, -1, self.cfg.chunk_actions, self.cfg.action_dim)  # (B, S, Jh, A)

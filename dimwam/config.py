@@ -124,6 +124,12 @@ class ModelConfig:
             raise ValueError(f"objective.history_actions ({self.objective.history_actions}) must be <= "
                              f"backbone.actions_per_segment ({self.backbone.actions_per_segment}): it keeps actions "
                              "of the latest executed chunk")
+        if self.bc is not None and (self.backbone.action_horizon, self.flow.execute_segments) != (1, 1):
+            raise ValueError("the BC reference has its own chunk: set model.bc.chunk and model.bc.execute, and leave "
+                             "backbone.action_horizon and flow.execute_segments at 1")
+        if self.flow.execute_segments > self.backbone.action_horizon:
+            raise ValueError(f"flow.execute_segments ({self.flow.execute_segments}) must be <= backbone.action_horizon "
+                             f"({self.backbone.action_horizon}): a decision executes segments of the chunk it predicted")
         if self.memory is None and self.progress_head:
             raise ValueError("progress_head=True needs memory: the head reads the memory tokens (eq:progress_prediction)")
 

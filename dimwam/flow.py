@@ -37,6 +37,9 @@ class FlowConfig:
     shift_action: float = 1.0  # LingBot-VA's action_snr_shift: actions are denoised on an unshifted schedule
     steps_video: int = 10  # Euler steps per predicted latent frame at inference; a CPU-friendly default
     steps_action: int = 10  # Euler steps per action chunk at inference
+    # E: segments of the predicted action horizon (backbone.action_horizon) executed per decision at inference,
+    # 1 <= E <= H; the chunk's later actions are logged, not executed. 1 = LingBot-VA's decision every segment
+    execute_segments: int = 1
     history_sigma_max: float = 0.5  # noisy-history augmentation draws u in [0, this) before the shift (LingBot-VA)
     # what the network's action output means: "velocity" e - x (LingBot-VA) or "sample", the clean chunk x (above)
     action_prediction: str = "velocity"
@@ -45,7 +48,7 @@ class FlowConfig:
         for name in ("shift_video", "shift_action"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FlowConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("steps_video", "steps_action"):
+        for name in ("steps_video", "steps_action", "execute_segments"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FlowConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.action_prediction not in PREDICTIONS:

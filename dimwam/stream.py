@@ -29,7 +29,9 @@ class StreamingPolicy:
 
     Per decision: `observe(latent_frame, actions_executed)` with the newest real frame and the J actions executed
     since the previous one (None for the first frame), then `predict(...)` for the imagined next frame and the
-    next J actions. Memory tokens condition the noisy tokens only and never enter the cache.
+    next J H actions (H = backbone.action_horizon), of which it returns the first E J to execute (E =
+    flow.execute_segments): observe every segment, predict every E. Memory tokens condition the noisy tokens only
+    and never enter the cache.
     """
 
     def __init__(self, model: WorldActionModel, instruction, batch: int, action_history: bool = True):
@@ -123,16 +125,17 @@ class StreamingPolicy:
     @torch.no_grad()
     def predict(self, steps_video: int | None = None, steps_action: int | None = None, skip_video: bool | None = None,
                 generator: torch.Generator | None = None, noise_scale: float = 1.0):
-        """Imagine frame i and denoise the next J actions (eq:wam_conditioned_prediction).
+        """Imagine frame i and denoise the next J H actions (eq:wam_conditioned_prediction; H = 1: the next J).
 
         skip_video: do not imagine frame i, the actions do not see it (Fast-WAM); None: skip when the model was
         trained with skip_video_prob = 1, i.e. its actions never saw an imagined frame.
         Noise is drawn from `generator` (CPU), video first, then actions, each time (also when skip_video), and
         multiplied by `noise_scale` (the sampling temperature: 1 samples the learned distribution, 0 integrates
         from its centre, a deterministic chunk; the same draws are made whatever the scale).
-        Returns (latents (B, V, C, h, w) or None when skip_video, raw actions (B, J, A), extras) with extras:
-        "segment" i, "memory" the MemoryState M_i, "readout", "progress" (B, P) probabilities or None,
-        "noise_video" and "noise_action".
+        Returns (latents (B, V, C, h, w) or None when skip_video, the raw actions to execute (B, E J, A), extras)
+        with extras: "chunk" the whole raw chunk (B, Jh, A) (its actions past E J are not executed: the driver logs
+        them), "segment" i, "memory" the MemoryState M_i, "readout", "progress" (B, P) probabilities or None,
+        "noise_video" and "noise_action" (B, Jh, A).
         """
         m, c, fl, i = self.model, self.cfg.backbone, self.cfg.flow, self.t
         if i == 0:
@@ -145,7 +148,7 @@ class StreamingPolicy:
         if not noise_scale >= 0:
             raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
         noise_v = torch.randn((B, c.cameras, c.latent_channels, c.latent_size, c.latent_size), generator=generator)
-        noise_a = torch.randn((B, c.actions_per_segment, c.action_dim), generator=generator)
+        noise_a = torch.randn((B, c.chunk_actions, c.action_dim), generator=generator)
         noise_v, noise_a = (noise_scale * noise_v).to(dev), (noise_scale * noise_a).to(dev)
         if self.cfg.objective.action_regression:  # as trained: one step from the noise's mean, x = -v(0, 1)
             steps_action, noise_a = 1, torch.zeros_like(noise_a)
@@ -174,10 +177,11 @@ class StreamingPolicy:
             out = bb.action_head(hidden)[:, 0]
             return velocity_from_sample(x, out, sigma) if fl.action_prediction == "sample" else out
 
-        actions = euler_sample(velocity_action, noise_a, steps_action, fl.shift_action)  # (B, J, A) normalised
+        actions = euler_sample(velocity_action, noise_a, steps_action, fl.shift_action)  # (B, Jh, A) normalised
         progress = None
         if readout is not None and self.cfg.progress_head:
             progress = m.dhem.progress(readout).softmax(-1)
-        extras = {"segment": i, "memory": self.memory, "readout": readout, "progress": progress,
+        chunk = m.denormalize_actions(actions)  # (B, Jh, A)
+        extras = {"chunk": chunk, "segment": i, "memory": self.memory, "readout": readout, "progress": progress,
                   "noise_video": noise_v, "noise_action": noise_a}
-        return latents, m.denormalize_actions(actions), extras
+        return latents, chunk[:, :fl.execute_segments * c.actions_per_segment], extras

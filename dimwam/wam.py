@@ -13,13 +13,16 @@ segment i the model has observed frames 0..i-1 and executed actions up to J(i-1)
 the imagined frame into its cache as clean tokens, and denoises the next J actions J(i-1) .. J i - 1 (the ones that
 lead from the last real frame to the imagined one) while seeing it; so the noisy actions of segment k see the
 clean video of segment k, the model's own prediction at inference and the real frame in training
-(docs/design.md, "Model").
+(docs/design.md, "Model"). With an action horizon H = backbone.action_horizon > 1, the noisy action tokens of
+segment k carry J H actions, J(k-1) .. J(k-1+H) - 1: the J leading to frame k, then those of segments k+1 ..
+k+H-1; the clean (executed) action tokens stay J per segment.
 Memory M_i holds the writes of the real frames 0..i-1, i.e. everything observed; its readout conditions the noisy
 video and action tokens of segment i at RoPE coordinate pi_cur = i.
 
 Shape key: B batch, F frames of an episode prefix, S segments of a training window, V cameras, C latent channels,
-h x w latent size, J actions per segment, A action dim, Ta control steps, Lv video tokens per frame, D width,
-K banks, N slots, M = N K memory tokens, T instruction tokens, H heads, E head dim, P progress bins.
+h x w latent size, J actions per segment, Jh = J x action_horizon actions of a predicted chunk, A action dim,
+Ta control steps, Lv video tokens per frame, D width, K banks, N slots, M = N K memory tokens, T instruction tokens,
+H heads, E head dim, P progress bins.
 
 Design choices (where the paper is silent; docs/design.md, "Model", lists the deviations):
 - Event features X_i (eq:bank_conditioned_extraction) are the backbone's patch embeddings of the real latent
@@ -56,6 +59,16 @@ Design choices (where the paper is silent; docs/design.md, "Model", lists the de
   implied velocity (x_s - x^) / s with the same Euler steps; the video head keeps the velocity.
 - Loss reductions: video MSE averaged per frame, then over segments; action MSE averaged over the valid actions
   of each segment, then over segments (LingBot-VA's per-frame normalisation); both exclude segment 0.
+- Action horizon (`backbone.action_horizon` H, `flow.execute_segments` E; not in LingBot-VA's recipe as this
+  project implements it, H = E = 1; the paper predicts "over prediction horizon H" without fixing it): segment k's
+  noisy chunk is the J H actions from J(k-1), and a decision executes its first E J (`StreamingPolicy.predict`),
+  the rest logged; the policy observes every segment and decides every E. The noisy actions see what they see at
+  H = 1 (the mask is by segment and block, not by token count); action j = m J + r of the chunk sits at RoPE
+  frame coordinate k - 1 + m + (r + 1)/(J + 1), where segment k + m places it. Training targets past the window's
+  last frame come from the episode (`batch_windows` carries (H - 1) J more actions); past the episode's end they
+  are padding, out of the loss. Measured reason (docs/results.md, the ladder): the behaviour-cloning reference
+  completes put_back_block's first two stages in 20/20 and 20/20 rollouts with 16-action chunks, 8 executed, in
+  17/20 and 12/20 with 4-action chunks, all executed; the world action model at J = 4 in 15/20 and 12/20.
 - Progress targets use i over the episode's T frames: y_i = min(floor(B i / (T - 1)), B - 1) (eq:progress_loss).
 """
 
@@ -79,7 +92,8 @@ if TYPE_CHECKING:
 
 # batch keys of `WorldActionModel.loss`
 LATENTS = "latents"  # (B, F, V, C, h, w) float: standardised latents of frames 0..F-1 of each episode
-ACTIONS = "actions"  # (B, Ta, A) float: raw actions by control step; frame k is observed before action J k
+ACTIONS = "actions"  # (B, Ta, A) float: raw actions by control step; frame k is observed before action J k; the
+# targets reach action J (F - 2 + H) - 1 with H = backbone.action_horizon (missing ones are padding, out of the loss)
 ACTION_MASK = "action_mask"  # (B, Ta) bool, optional: True for real (not padded) actions
 NUM_FRAMES = "num_frames"  # (B,) long, optional: real frames per row (default F)
 EPISODE_FRAMES = "episode_frames"  # (B,) long, optional: frames of the whole episode (default NUM_FRAMES)
@@ -87,20 +101,25 @@ START = "start"  # (B,) long, optional: first segment of each training window (d
 INSTRUCTION = "instruction"  # str, or list of B str
 
 
-def action_blocks(actions, frames: int, J: int, mask=None):
-    """Group control-step actions into segments: block k = actions J(k-1) .. Jk - 1, block 0 = zeros.
+def action_blocks(actions, frames: int, J: int, mask=None, horizon: int = 1):
+    """Group control-step actions into segments: block k = actions J(k-1) .. J(k-1+horizon) - 1, block 0 = the zero
+    cold-start chunk followed (horizon > 1) by actions 0 .. J(horizon-1) - 1.
 
-    actions (B, Ta, A), mask (B, Ta) bool or None -> blocks (B, F, J, A), valid (B, F, J) bool.
-    Actions after the last frame lead to no observed frame and are dropped; missing ones are padding.
+    actions (B, Ta, A), mask (B, Ta) bool or None -> blocks (B, F, J horizon, A), valid (B, F, J horizon) bool.
+    Actions that no block reaches are dropped (horizon 1: those after the last frame, which lead to no observed
+    frame); missing ones are padding (invalid). The first J of a block are the actions leading to its frame.
     """
     B, Ta, A = actions.shape
-    need = (frames - 1) * J
+    need = (frames - 2 + horizon) * J
     mask = torch.ones(B, Ta, dtype=torch.bool, device=actions.device) if mask is None else mask.bool()
-    a = F.pad(actions, (0, 0, 0, max(0, need - Ta)))[:, :need]  # (B, (F-1) J, A)
-    m = F.pad(mask, (0, max(0, need - Ta)))[:, :need]  # (B, (F-1) J)
-    a = torch.cat([a.new_zeros(B, J, A), a], dim=1).reshape(B, frames, J, A)  # (B, F, J, A)
-    m = torch.cat([m.new_zeros(B, J), m], dim=1).reshape(B, frames, J)  # (B, F, J)
-    return a, m
+    a = F.pad(actions, (0, 0, 0, max(0, need - Ta)))[:, :need]  # (B, (F-2+horizon) J, A)
+    m = F.pad(mask, (0, max(0, need - Ta)))[:, :need]  # (B, (F-2+horizon) J)
+    a = torch.cat([a.new_zeros(B, J, A), a], dim=1)  # (B, (F-1+horizon) J, A): the cold start first
+    m = torch.cat([m.new_zeros(B, J), m], dim=1)  # (B, (F-1+horizon) J)
+    if horizon == 1:
+        return a.reshape(B, frames, J, A), m.reshape(B, frames, J)  # (B, F, J, A), (B, F, J)
+    at = (J * torch.arange(frames, device=a.device)[:, None] + torch.arange(J * horizon, device=a.device)).flatten()
+    return a[:, at].reshape(B, frames, J * horizon, A), m[:, at].reshape(B, frames, J * horizon)  # (B, F, Jh, A)
 
 
 def _select(apply, new: MemoryState, old: MemoryState) -> MemoryState:
@@ -252,20 +271,20 @@ class WorldActionModel(ActionBounds):
         frame (B, S) long: consecutive absolute segment indices (RoPE frame coordinates and pi_cur);
         noisy_video, clean_video (B, S, V, C, h, w), noisy_video None for no noisy video tokens;
         sigma_video, clean_sigma (B, S) adaLN noise levels;
-        noisy_action, clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
+        noisy_action (B, S, Jh, A), clean_action (B, S, J, A) normalised; sigma_action (B, S); text (B, T, D), text_mask (B, T);
         memory: readouts of the S segments or None; clean_keep (B, S Lv + S J) bool or None: clean-KV dropout over
         [clean video | clean action] tokens (False hides the token from later segments); hide_video (B, S) bool or
         None: these segments' noisy actions do not see their clean video (Fast-WAM training); hide_actions (B,) bool
         or None: in these rows the clean action tokens are hidden but for each segment's latest executed action
         (action-history dropout, `hide_history`); dense: use the dense
         mask (the reference) instead of its exact `partition` (the fast path; tests check they agree).
-        Returns the predictions of the noisy tokens: video (B, S, V, C, h, w) or None, actions (B, S, J, A).
+        Returns the predictions of the noisy tokens: video (B, S, V, C, h, w) or None, actions (B, S, Jh, A).
         """
         bb, c = self.backbone, self.cfg.backbone
         B, S = frame.shape
         seg = torch.arange(S, device=frame.device)  # window-relative segment ids for the mask
         f = frame.float()
-        nv, na = S * c.tokens_per_frame, S * c.actions_per_segment
+        nv, na = S * c.tokens_per_frame, S * c.chunk_actions  # noisy video and noisy action tokens
         # noisy_video None: no noisy video tokens (nothing but their own outputs sees them: the noisy actions are
         # another block), the exact action predictions at two thirds of the tokens; the video output is None
         o = nv if noisy_video is not None else 0  # where the clean video starts
@@ -338,9 +357,10 @@ class WorldActionModel(ActionBounds):
             seg_valid = seg_valid & ((pos >= bc.window - 1) | (start[:, None] == 0))
         rows = torch.arange(B, device=dev)[:, None]
         z = lat[rows, idx]  # (B, S, V, C, h, w)
-        blocks, bvalid = action_blocks(self.normalize_actions(batch[ACTIONS].to(dev)), Fr, bc.actions_per_segment,
-                                       batch.get(ACTION_MASK))
-        a, a_valid = blocks[rows, idx], bvalid.to(dev)[rows, idx] & seg_valid[..., None]  # (B, S, J, A), (B, S, J)
+        J = bc.actions_per_segment
+        blocks, bvalid = action_blocks(self.normalize_actions(batch[ACTIONS].to(dev)), Fr, J, batch.get(ACTION_MASK),
+                                       bc.action_horizon)
+        a, a_valid = blocks[rows, idx], bvalid.to(dev)[rows, idx] & seg_valid[..., None]  # (B, S, Jh, A), (B, S, Jh)
 
         def rand(*shape):
             return torch.rand(shape, generator=generator).to(dev)
@@ -358,7 +378,7 @@ class WorldActionModel(ActionBounds):
         cs = sample_sigma((B, S), fl.shift_video, high=fl.history_sigma_max, generator=generator).to(dev)
         cs = torch.where(renoise[:, None], cs, torch.zeros_like(cs))
         clean_video = add_noise(z, randn(z.shape), cs)
-        n_clean = S * (bc.tokens_per_frame + bc.actions_per_segment)
+        n_clean = S * (bc.tokens_per_frame + J)  # clean (executed) actions: J per segment whatever the horizon
         keep = rand(B, n_clean) >= obj.kv_dropout if obj.kv_dropout > 0 else None
         hide = rand(B, S) < obj.skip_video_prob if obj.skip_video_prob > 0 else None
         no_history = rand(B) < obj.action_history_dropout if obj.action_history_dropout > 0 else None
@@ -369,7 +389,7 @@ class WorldActionModel(ActionBounds):
             mem = self.memory_readouts(self.event_features(lat[:, :max(1, int(idx.max()))]), idx)
         video = obj.lambda_video > 0  # else the noisy video tokens are left out: they affect only L_video
         vv, va = self.denoise_window(idx, add_noise(z, ev, sv) if video else None, sv, clean_video, cs,
-                                     add_noise(a, ea, sa), sa, a, text, text_mask, mem, keep, hide, no_history)
+                                     add_noise(a, ea, sa), sa, a[:, :, :J], text, text_mask, mem, keep, hide, no_history)
 
         n_seg = seg_valid.sum().clamp_min(1)
         if video:
@@ -379,7 +399,7 @@ class WorldActionModel(ActionBounds):
             l_video = z.new_zeros(())
         # the action head's output is the velocity e - x, or (flow.action_prediction "sample") the clean chunk x
         a_target = a if fl.action_prediction == "sample" else velocity_target(a, ea)
-        l_action = ((va - a_target) ** 2).mean(-1) * a_valid  # (B, S, J) masked
+        l_action = ((va - a_target) ** 2).mean(-1) * a_valid  # (B, S, Jh) masked
         has = a_valid.any(-1)  # (B, S)
         l_action = ((l_action.sum(-1) / a_valid.sum(-1).clamp_min(1)) * has).sum() / has.sum().clamp_min(1)
         total = obj.lambda_video * l_video + l_action  # eq:complete_objective (lambda_video = 1 there)

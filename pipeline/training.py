@@ -69,8 +69,12 @@ def window_span(frames: int, segments: int, gen: torch.Generator) -> tuple[int, 
     return start, min(frames, start + segments)
 
 
-def batch_windows(episodes: list[Episode], segments: int, n: int, gen: torch.Generator) -> dict:
-    """`n` random training windows as a `WorldActionModel.loss` batch (rows padded to the longest prefix)."""
+def batch_windows(episodes: list[Episode], segments: int, n: int, gen: torch.Generator, horizon: int = 1) -> dict:
+    """`n` random training windows as a `WorldActionModel.loss` batch (rows padded to the longest prefix).
+
+    With an action horizon of `horizon` segments (model.backbone.action_horizon), a row also carries the
+    (horizon - 1) J actions after its window's actions, the targets of its last segments' chunks; past the
+    episode's end they are padding (action mask False)."""
     from dimwam import wam as W
 
     picks = torch.randint(0, len(episodes), (n,), generator=gen).tolist()
@@ -82,12 +86,13 @@ def batch_windows(episodes: list[Episode], segments: int, n: int, gen: torch.Gen
     Fm = max(stop for _, _, stop in rows)
     J = episodes[0].actions.shape[0] // episodes[0].latents.shape[0]
     lat = torch.zeros(n, Fm, *episodes[0].latents.shape[1:])
-    act = torch.zeros(n, Fm * J, episodes[0].actions.shape[1])
-    mask = torch.zeros(n, Fm * J, dtype=torch.bool)
+    act = torch.zeros(n, (Fm + horizon - 1) * J, episodes[0].actions.shape[1])
+    mask = torch.zeros(n, (Fm + horizon - 1) * J, dtype=torch.bool)
     for r, (e, start, stop) in enumerate(rows):
         lat[r, :stop] = e.latents[:stop]
-        act[r, :stop * J] = e.actions[:stop * J]
-        mask[r, :stop * J] = e.action_mask[:stop * J]
+        t = min((stop + horizon - 1) * J, e.actions.shape[0])
+        act[r, :t] = e.actions[:t]
+        mask[r, :t] = e.action_mask[:t]
     return {W.LATENTS: lat, W.ACTIONS: act, W.ACTION_MASK: mask,
             W.NUM_FRAMES: torch.tensor([stop for _, _, stop in rows]),
             W.EPISODE_FRAMES: torch.tensor([e.latents.shape[0] for e, _, _ in rows]),
@@ -273,7 +278,7 @@ def _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step,
         sums: dict[str, float] = {}
         segs = 0
         for _ in range(tc.grad_accum):
-            batch = batch_windows(episodes, S, tc.batch_size, gen)
+            batch = batch_windows(episodes, S, tc.batch_size, gen, preset.model.backbone.action_horizon)
             batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
             loss, terms = net(batch, gen)
             (loss / tc.grad_accum).backward()
