@@ -196,6 +196,17 @@ def test_action_positions_lie_between_frames():
     assert (pos[0, :, 1:] == -1).all()
 
 
+def test_action_positions_of_a_longer_chunk_continue_where_the_next_segments_place_theirs():
+    bb = Backbone(CFG)
+    J = CFG.actions_per_segment
+    frame = torch.tensor([[3.0, 4.0]])
+    chunk = bb._positions_action(frame, 3 * J).reshape(1, 2, 3 * J, 3)  # action horizon 3: segments k .. k + 2
+    single = bb._positions_action(frame[0] + torch.arange(3.0)[:, None]).reshape(3, 2, J, 3)  # those segments'
+    assert torch.equal(chunk[0, :, :J], single[0])  # the first J: exactly where a J-action chunk puts them
+    assert torch.allclose(chunk[0], single.permute(1, 0, 2, 3).reshape(2, 3 * J, 3), atol=1e-6)
+    assert (chunk[0, :, :, 0].diff() > 0).all() and (chunk[0, 0, J:, 0] > 3).all()  # past the frame k = 3
+
+
 def test_rope_scores_depend_only_on_position_differences():
     bb = Backbone(CFG)
     q, k = torch.randn(1, 1, 1, CFG.head_dim), torch.randn(1, 1, 1, CFG.head_dim)

@@ -866,3 +866,136 @@ def test_the_history_noise_level_conditions_the_clean_tokens():
         assert _changed(ca[:, s], ba[:, s]), s
         if s > k:
             assert _changed(cv[:, s], bv[:, s]), s
+
+
+# -----------------------------------------------------------------------------
+# action horizon: noisy chunks of H segments' actions, E of them executed per decision (dimwam/wam.py)
+
+H, E = 4, 2
+
+
+def _horizon(cfg: ModelConfig = DEBUG, horizon: int = H, execute: int = E) -> ModelConfig:
+    return replace(cfg, backbone=replace(cfg.backbone, action_horizon=horizon),
+                   flow=replace(cfg.flow, execute_segments=execute))
+
+
+def test_action_blocks_with_a_horizon_carry_the_next_segments_actions():
+    J, F = 4, 3
+    actions = torch.arange(16, dtype=torch.float32).reshape(1, 16, 1)  # action t has value t
+    blocks, valid = action_blocks(actions, F, J, horizon=3)
+    assert blocks.shape == (1, F, 12, 1) and valid.shape == (1, F, 12)
+    assert blocks[0, 1, :, 0].tolist() == list(range(12))  # frame 1's four, then those of segments 2 and 3
+    assert blocks[0, 2, :, 0].tolist() == list(range(4, 16))
+    assert (blocks[0, 0, :4] == 0).all() and not valid[0, 0, :4].any()  # the cold-start chunk leads segment 0's
+    assert valid[0, 1:].all()
+    _, v = action_blocks(actions[:, :14], F, J, horizon=3)  # past the episode's end: padding
+    assert v[0, 2].tolist() == [True] * 10 + [False] * 2 and v[0, 1].all()
+    assert torch.equal(action_blocks(actions, F, J, horizon=1)[0], action_blocks(actions, F, J)[0])
+
+
+def test_horizon_loss_backpropagates_with_a_chunk_of_J_H_noisy_actions_and_J_clean_ones():
+    cfg = _horizon()
+    c = cfg.backbone
+    m = _model(cfg)  # away from the adaLN-Zero start, so the gradient reaches the embeddings
+    batch = _batch(F=9)
+    batch[START] = torch.tensor([0, 3])
+    total, terms = m.loss(batch, generator=torch.Generator().manual_seed(0))
+    assert set(terms) == {"video", "action", "div", "prog", "total"} and torch.isfinite(total)
+    total.backward()
+    for name in ("backbone.action_out.weight", "backbone.action_embed.weight", "backbone.video_out.weight"):
+        assert m.get_parameter(name).grad.abs().sum() > 0, name
+    seen = []
+    _spy_denoise_window(m, seen)
+    m.loss(batch, generator=torch.Generator().manual_seed(0))
+    B, S = 2, cfg.objective.segments
+    assert seen[0]["noisy_action"].shape == (B, S, c.chunk_actions, c.action_dim) and c.chunk_actions == 4 * H
+    assert seen[0]["clean_action"].shape == (B, S, c.actions_per_segment, c.action_dim)
+    assert seen[0]["clean_keep"].shape == (B, S * (c.tokens_per_frame + c.actions_per_segment))
+    m = _model(cfg)
+    args = _masked_window(m, 5)  # with memory, clean-KV dropout and hidden video
+    args = args[:5] + (torch.randn(2, 8, c.chunk_actions, 8),) + args[6:]
+    with torch.no_grad():
+        (vv, va), (rv, ra) = m.denoise_window(*args), m.denoise_window(*args, dense=True)
+    assert vv.shape == args[1].shape and va.shape == (2, 8, c.chunk_actions, 8)
+    assert torch.allclose(vv, rv, atol=1e-5) and torch.allclose(va, ra, atol=1e-5)  # partition == dense mask
+
+
+def test_horizon_targets_past_the_window_are_the_episodes_actions_and_padding_is_out_of_the_loss():
+    """At H = 4 the last segments' chunks reach past the last frame: actions there are targets (the loss changes
+    with them) unless masked as padding; at H = 1 they are dropped. Under action regression the noisy chunk is
+    all zeros (level 1, zero noise), so the actions enter the loss as targets only."""
+    F, J = 9, 4
+    base = _batch(F=F)
+    base[ACTIONS] = torch.randn(2, J * (F + H - 1), 8, generator=torch.Generator().manual_seed(3))
+    base[START] = torch.tensor([F - DEBUG.objective.segments] * 2)  # windows that end at the last frame
+    later = dict(base, **{ACTIONS: base[ACTIONS].clone()})
+    later[ACTIONS][:, J * (F - 1):] += 1.0  # the actions after the last frame
+    masked = {k: dict(v, **{ACTION_MASK: torch.arange(J * (F + H - 1)).expand(2, -1) < J * (F - 1)})
+              for k, v in (("base", base), ("later", later))}
+    for cfg, differs in ((_horizon(), True), (DEBUG, False)):
+        m = _model(replace(cfg, objective=replace(cfg.objective, action_regression=True)))
+        m.set_action_stats(-3 * torch.ones(8), 3 * torch.ones(8))
+
+        def loss(b):
+            with torch.no_grad():
+                return m.loss(b, generator=torch.Generator().manual_seed(0))[1]["action"]
+
+        assert (not torch.allclose(loss(base), loss(later), atol=1e-6)) == differs
+        assert torch.allclose(loss(masked["base"]), loss(masked["later"]), atol=1e-7)
+
+
+@pytest.mark.parametrize("variant", ["debug", "debug/lingbot-va"])
+def test_horizon_stream_predicting_every_E_segments_equals_the_training_forward(variant):
+    """H = 4, E = 2: the stream observes every segment and predicts at segments 1, 3, 5, ...; each prediction is
+    the training forward's at that segment on the same inputs and noise, the whole chunk of J H actions, of which
+    `predict` returns the first E J to execute."""
+    cfg = _horizon(get_preset(variant).model)
+    J, Jh = cfg.backbone.actions_per_segment, cfg.backbone.chunk_actions
+    m = _model(cfg)
+    m.set_action_stats(torch.linspace(-2, 0, 8), torch.linspace(1, 3, 8))
+    B, F = 2, 9
+    g = torch.Generator().manual_seed(1)
+    executed = torch.randn(F, B, J, 8, generator=torch.Generator().manual_seed(2))
+    real = _latents(B, F, cfg, seed=4)
+    policy = m.stream(TEXT, batch=B)
+    policy.observe(real[:, 0])
+    Z, NV, NA, chunks, decided = [real[:, 0]], [torch.zeros_like(real[:, 0])], [torch.zeros(B, Jh, 8)], [], []
+    for i in range(1, F):
+        if (i - 1) % E == 0:
+            z, a, ex = policy.predict(steps_video=1, steps_action=1, generator=g)
+            assert a.shape == (B, E * J, 8) and ex["chunk"].shape == (B, Jh, 8) and ex["noise_action"].shape == (B, Jh, 8)
+            assert torch.equal(a, ex["chunk"][:, :E * J])
+            NV.append(ex["noise_video"]), NA.append(ex["noise_action"]), chunks.append(ex["chunk"]), decided.append(i)
+        else:  # no decision: a real frame, as the driver observes between decisions
+            z = real[:, i]
+            NV.append(torch.zeros_like(z)), NA.append(torch.zeros(B, Jh, 8))
+        Z.append(z)
+        policy.observe(z, executed[i])
+    Z, NV, NA = torch.stack(Z, 1), torch.stack(NV, 1), torch.stack(NA, 1)
+    blocks = torch.cat([torch.zeros(B, 1, J, 8), m.normalize_actions(executed[1:].transpose(0, 1))], 1)
+    pz, pa, _ = _teacher_forced(m, Z, blocks, NV, NA)
+    assert decided == [1, 3, 5, 7] and pa.shape == (B, F, Jh, 8)
+    assert torch.allclose(pz[:, decided], Z[:, decided], atol=1e-4), (pz[:, decided] - Z[:, decided]).abs().max()
+    got = torch.stack(chunks, 1)
+    assert torch.allclose(pa[:, decided], got, atol=1e-4), (pa[:, decided] - got).abs().max()
+    assert (got[:, :, E * J:] - got[:, :, :J].mean(2, keepdim=True)).abs().mean() > 1e-2  # the tail is not a copy
+
+
+def test_action_horizon_and_executed_segments_are_checked_in_one_line():
+    from dimwam.config import PresetError, override
+
+    p = override(get_preset("debug"), ["model.backbone.action_horizon=4", "model.flow.execute_segments=2"])
+    assert (p.model.backbone.chunk_actions, p.model.flow.execute_segments) == (16, 2)
+    d = get_preset("debug")
+    assert (d.model.backbone.action_horizon, d.model.flow.execute_segments) == (1, 1)
+    for bad, needle in [(["model.backbone.action_horizon=0"], "action_horizon must be >= 1, got 0"),
+                        (["model.flow.execute_segments=0"], "execute_segments must be >= 1, got 0"),
+                        (["model.backbone.action_horizon=2", "model.flow.execute_segments=3"],
+                         r"execute_segments \(3\) must be <= backbone.action_horizon \(2\)")]:
+        with pytest.raises(PresetError, match=needle) as err:
+            override(d, bad)
+        assert "\n" not in str(err.value)
+    from dimwam.config import with_model
+
+    with pytest.raises(PresetError, match="BC reference has its own chunk"):
+        override(with_model(d, "bc"), ["model.backbone.action_horizon=2"])
