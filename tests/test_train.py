@@ -210,6 +210,29 @@ def test_training_windows_cover_every_segment_alike(frames, segments):
     assert p.max() <= 2 * max(floor, p.min()), (p.max(), p.min())  # clamping favours the ends, at most 2x
 
 
+def test_batches_carry_the_actions_an_action_horizon_needs_past_the_window():
+    """With action horizon H a row carries the (H - 1) J actions after its window's, the targets of its last
+    segments' chunks, from the episode; past the episode's end they are padding (mask False). H = 1: as before."""
+    from dimwam.wam import ACTION_MASK, ACTIONS, EPISODE_FRAMES, NUM_FRAMES
+    from pipeline.dataset import Episode
+    from pipeline.training import batch_windows
+
+    J, H, S = 4, 4, 5
+    episodes = [Episode(torch.zeros(F, 1, 2, 2, 2), torch.arange(F * J, dtype=torch.float32)[:, None].expand(-1, 3),
+                        torch.arange(F * J) < F * J - 2, "x", "t", "M(1)", 0) for F in (7, 12)]
+    for horizon in (1, H):
+        b = batch_windows(episodes, S, 16, torch.Generator().manual_seed(0), horizon)
+        Fm = int(b[NUM_FRAMES].max())
+        assert b[ACTIONS].shape == (16, (Fm + horizon - 1) * J, 3)
+        for r, stop in enumerate(b[NUM_FRAMES].tolist()):
+            e = episodes[0] if b[EPISODE_FRAMES][r] == 7 else episodes[1]
+            t = min((stop + horizon - 1) * J, e.actions.shape[0])
+            assert torch.equal(b[ACTIONS][r, :t], e.actions[:t]) and not b[ACTIONS][r, t:].any()
+            assert torch.equal(b[ACTION_MASK][r, :t], e.action_mask[:t]) and not b[ACTION_MASK][r, t:].any()
+    ends = b[NUM_FRAMES] == b[EPISODE_FRAMES]  # windows at an episode's end: their last chunks run past it
+    assert set(b[EPISODE_FRAMES][ends].tolist()) == {7, 12}
+
+
 def test_set_changes_the_preset_and_is_recorded(encoded, tmp_path):
     ck = tmp_path / "ck"
     p = run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 1, "--set", "model.backbone.patch=1",
