@@ -15,7 +15,7 @@ from typing import Callable, Iterator
 
 from pipeline.errors import DimwamError
 from pipeline.lock import LOCK_NAME, exclusive
-from pipeline.store import EpisodeStore
+from pipeline.store import LATENT, EpisodeStore
 from pipeline.workers import run_jobs
 
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
@@ -133,6 +133,54 @@ def collect(out: Path, seeds: dict[str, list[int]], env_config: dict, workers: i
             if on_episode is not None:
                 on_episode(info)
     return store
+
+
+def repair(out: Path, workers: int = 1, on_plan: Callable[[int], None] | None = None,
+           on_episode: Callable[[dict], None] | None = None) -> dict:
+    """Re-collect, in place, every episode of `out/` with a damaged chunk or bag (docs/design.md, "Data").
+
+    Demonstrations are deterministic by seed: the damage is found by decoding every chunk and bag
+    (`EpisodeStore.damage(deep=True)`, `bag_problems(deep=True)`), the episodes are journaled
+    (`begin_repair`), and each is re-collected from its seed and written over its own rows
+    (`rewrite_episode`), the journal shrinking after each one, so a kill at any point loses nothing and the
+    next `--repair` finishes it. Damaged latents are only marked stale, with those of every re-collected
+    episode: `dimwam encode` then redoes just them. Last, arrays written before the checksum codec are
+    rewritten with it (`add_checksums`). Returns {"episodes", "identical", "stale_latents", "checksums_added"}."""
+    from pipeline.bag import bag_name, remove_stale_bag
+
+    check_rendering()
+    out = Path(out)
+    if not (out / STORE_NAME).exists():
+        raise DimwamError(f"--repair: {out} holds no {STORE_NAME}; give a directory written by `dimwam collect`")
+    with exclusive(out):
+        store = EpisodeStore.open(out / STORE_NAME, mode="a")
+        damaged = store.damage(deep=True)
+        if meta := [d for d in damaged if d.array.startswith("meta/")]:
+            raise DimwamError(store.refusal(meta[0]))
+        episodes = set(store.repairing) | set(store.bag_problems(out / BAGS_NAME, deep=True))
+        for d in damaged:
+            if not d.derived:
+                episodes |= set(range(d.episodes[0], d.episodes[1] + 1))
+        store.begin_repair(episodes, damaged)
+        infos, env_config = store.infos(), store.attrs["env_config"]
+        index, jobs = {}, []
+        for i in sorted(episodes):
+            task, seed = infos[i]["task"], int(infos[i]["seed"])
+            bag = out / BAGS_NAME / bag_name(task, seed)
+            remove_stale_bag(bag)
+            index[(task, seed)] = i
+            jobs.append(CollectJob(task, seed, env_config, str(bag)))
+        if on_plan is not None:
+            on_plan(len(jobs))
+        identical = 0
+        for _, rec in _results(jobs, workers):
+            info = dict(rec.info, bag=Path(rec.bag).name)
+            identical += store.rewrite_episode(index[(info["task"], int(info["seed"]))], rec.steps, rec.frames, info)
+            if on_episode is not None:
+                on_episode(info)
+        rewritten = store.add_checksums()  # a store from before the checksum codec gets it, values unchanged
+        return {"episodes": sorted(episodes), "identical": identical, "stale_latents": store.stale(LATENT),
+                "checksums_added": rewritten}
 
 
 def _results(jobs: list[CollectJob], workers: int) -> Iterator:

@@ -91,21 +91,34 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
     model.freeze()
     report = {"encoder": str(enc_path), "encoder_id": model.encoder_id, "stores": {}}
     done = {s.path: s.has(LATENT) and s.attrs.get("encoder_id") == model.encoder_id and not force for s in stores}
+    # after `dimwam collect --repair`: only the repaired episodes' latents are redone (same encoder, no --force)
+    stale = {s.path: s.stale(LATENT) if s.attrs.get("encoder_id") == model.encoder_id and not force else []
+             for s in stores}
+    todo = {s.path: sum(len(range(*s.frame_slice(i).indices(s.n_frames))) for i in stale[s.path]) if stale[s.path]
+            else 0 if done[s.path] else s.n_frames for s in stores}
     if on_plan is not None:
-        on_plan(sum(s.n_frames for s in stores if not done[s.path]))
+        on_plan(sum(todo.values()))
+
+    def encoded(s: EpisodeStore, a: int, b: int) -> np.ndarray:
+        z = model.encode(torch.from_numpy(_frames(s, a, b))).numpy().astype(np.float32)  # (n, V, C, h, w)
+        if progress:
+            progress(b - a)
+        return z
+
     for s in stores:
         if done[s.path]:
             log(f"{s.path}: latents from this encoder already present; nothing to do (--force re-encodes)")
             report["stores"][str(s.path)] = "skipped"
             continue
+        if stale[s.path]:
+            s.rewrite_frame_rows(LATENT, stale[s.path], lambda a, b, s=s: encoded(s, a, b))
+            report["stores"][str(s.path)] = f"re-encoded {len(stale[s.path])} repaired episodes"
+            log(f"{s.path}: {todo[s.path]} frames of the repaired episodes {stale[s.path]} re-encoded")
+            continue
 
         def chunks(s=s):
             for a in range(0, s.n_frames, CHUNK):
-                b = min(a + CHUNK, s.n_frames)
-                z = model.encode(torch.from_numpy(_frames(s, a, b))).numpy().astype(np.float32)  # (n, V, C, h, w)
-                if progress:
-                    progress(b - a)
-                yield z
+                yield encoded(s, a, min(a + CHUNK, s.n_frames))
 
         s.write_frame_array(LATENT, chunks(), {"encoder_id": model.encoder_id, "encoder_path": str(enc_path.resolve())})
         report["stores"][str(s.path)] = psnr(model, s)

@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 from collections import Counter
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, NamedTuple
@@ -72,6 +73,7 @@ class Damage(NamedTuple):
     chunk: str  # its key inside the array, e.g. "c/3/0"
     problem: str  # "missing" or "corrupt (<the decoder's complaint>)"
     episodes: tuple[int, int]  # first and last committed episode with rows in it
+    derived: bool  # in a derived array (latents): recomputed by `dimwam encode`, not re-collected
 
 
 _json_default = json_default
@@ -82,6 +84,21 @@ def _jsonable(d: Mapping[str, Any], what: str) -> dict[str, Any]:
         return json.loads(json.dumps(dict(d), default=_json_default))
     except (TypeError, ValueError) as exc:
         raise StoreError(f"{what} is not JSON-serialisable ({exc}); pass plain numbers, strings, lists, dicts") from None
+
+
+def _unswapped(path: Path, rewrite: Path) -> list[str]:
+    """Arrays an interrupted `add_checksums` moved aside before renaming their finished copy into place."""
+    names = (f"{m.parent.parent.name}/{m.parent.name}" for m in sorted(rewrite.glob("*/*/.complete")))
+    return [n for n in names if not (path / n).exists()]
+
+
+def _finish_swaps(path: Path, rewrite: Path) -> None:
+    """Complete the array swaps of an `add_checksums` a crash interrupted: a finished copy whose original was
+    already moved aside goes into place; everything else there is a leftover (the rerun copies it again)."""
+    for name in _unswapped(path, rewrite):
+        os.rename(rewrite / name, path / name)
+        (path / name / ".complete").unlink()
+    shutil.rmtree(rewrite)
 
 
 class EpisodeStore:
@@ -144,6 +161,12 @@ class EpisodeStore:
             raise StoreError(f"no dataset at {p}; run `dimwam collect` to create one, or check the path")
         if not (p / "zarr.json").is_file():
             raise StoreError(f"{p} is not a zarr v3 store (no zarr.json); point at a dataset made by `dimwam collect`")
+        if (rewrite := p.with_name(f".{p.name}.rewrite")).exists():
+            if mode == "a":
+                _finish_swaps(p, rewrite)
+            elif _unswapped(p, rewrite):
+                raise StoreError(f"{p}: a checksum rewrite was interrupted with {_unswapped(p, rewrite)[0]} moved "
+                                 f"aside; run `dimwam collect --repair {p.parent}` to finish it")
         try:
             with zarr.config.set(_ZARR_CONFIG):
                 g = zarr.open_group(p, mode="r" if mode == "r" else "r+", zarr_format=3)
@@ -510,7 +533,8 @@ class EpisodeStore:
                 arr[lo:hi]
             except Exception as exc:  # noqa: BLE001 - each codec raises its own type for bad bytes
                 problem = f"corrupt ({type(exc).__name__}: {exc})".replace("\n", " ")[:160]
-        return None if problem is None else Damage(name, key, problem, self._episodes_of(name, lo, hi))
+        derived = bool(arr.attrs.get("derived")) and name.startswith("data/")
+        return None if problem is None else Damage(name, key, problem, self._episodes_of(name, lo, hi), derived)
 
     def refusal(self, d: Damage) -> str:
         """The one-line message for damage `d`: what is broken, whose episodes, and the command that repairs it."""
@@ -519,11 +543,11 @@ class EpisodeStore:
         out = self.path.parent
         if d.array.startswith("meta/"):
             fix = "the commit record cannot be re-collected; re-create the dataset with `dimwam collect`"
-        elif self._arrays[d.array].attrs.get("derived"):
+        elif d.derived:
             fix = f"run `dimwam collect --repair {out}` and then `dimwam encode {out}`"
         else:
             fix = f"run `dimwam collect --repair {out}` to re-collect them"
-        return f"{self.path}: {d.array} chunk {d.chunk} is {d.problem} ({eps}); {fix}"
+        return f"{self.path} is damaged: {d.array} chunk {d.chunk} is {d.problem} ({eps}); {fix}"
 
     def _rows(self, name: str, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) of array `name`, refusing (StoreError, one line) a missing or undecodable chunk
@@ -582,6 +606,117 @@ class EpisodeStore:
         """Episodes whose rows of derived array `key` must be recomputed (set by a repair; `dimwam encode`)."""
         return list((self._derived().get(key) or {}).get("stale") or [])
 
+    # -- repair: damaged episodes re-made in place ------------------------------------------------------
+
+    @property
+    def repairing(self) -> list[int]:
+        """Episodes an unfinished `dimwam collect --repair` still has to re-collect (the repair journal)."""
+        return sorted(self._repairing)
+
+    def begin_repair(self, episodes: Iterable[int], damaged: Iterable[Damage] = ()) -> None:
+        """Start re-making `episodes` in place: journal them (root attr `repairing`) and mark every derived
+        array stale for them, in one atomic attrs write; then delete the `damaged` chunk files, so that the
+        partial writes of `rewrite_episode`/`rewrite_frame_rows` never decode their bad bytes. Derived-array
+        damage only marks its episodes stale. A crash anywhere leaves the journal, and the next repair redoes it."""
+        self._require_writable()
+        damaged = list(damaged)
+        journal = self._repairing | {int(i) for i in episodes}
+        derived = self._derived()
+        for key, entry in derived.items():
+            hit = {i for d in damaged if d.array == f"data/{key}" for i in range(d.episodes[0], d.episodes[1] + 1)}
+            if stale := set(entry.get("stale") or []) | journal | hit:
+                derived[key] = {**entry, "stale": sorted(stale)}
+        self._update_attrs(repairing=sorted(journal), derived=derived)
+        self._repairing = journal
+        for d in damaged:
+            (self.path / d.array / d.chunk).unlink(missing_ok=True)
+
+    def _write_rows(self, name: str, start: int, values: np.ndarray) -> None:
+        """Overwrite rows [start, start+len) of array `name` (tests monkeypatch this to kill a repair)."""
+        self._arrays[name][start : start + len(values)] = values
+
+    def rewrite_episode(self, i: int, steps: Mapping[str, Any], frames: Mapping[str, Any],
+                        info: Mapping[str, Any]) -> bool:
+        """Overwrite journaled episode `i` with its re-collection (same seed, so the same number of steps and
+        frames), then drop it from the journal; returns whether its info is unchanged. Derived arrays stay stale."""
+        self._require_writable()
+        if i not in self._repairing:
+            raise StoreError(f"episode {i} is not being repaired; start with `begin_repair`")
+        steps, frames, info, n_steps, n_frames = self._validate(steps, frames, info)
+        ss, fs = self.step_slice(i), self.frame_slice(i)
+        if (n_steps, n_frames) != (ss.stop - ss.start, fs.stop - fs.start):
+            raise StoreError(f"episode {i} (seed {info['seed']}) came back with {n_steps} steps and {n_frames} frames, "
+                             f"the store has {ss.stop - ss.start} and {fs.stop - fs.start}: the simulator did not replay "
+                             "the seed exactly here; re-collect the dataset into a new --out")
+        try:
+            old = json.loads(self._arrays["meta/info"][i : i + 1][0])
+        except Exception:  # noqa: BLE001 - a damaged info is what is being repaired
+            old = None
+        for key, v in steps.items():
+            self._write_rows(f"data/{key}", ss.start, v)
+        for key, v in frames.items():
+            self._write_rows(f"data/{key}", fs.start, v)
+        self._write_rows("meta/success", i, np.array([info["success"]]))
+        self._write_rows("meta/info", i, np.array([json.dumps(info)], dtype=object))
+        self._repairing.discard(i)
+        self._update_attrs(repairing=sorted(self._repairing))
+        return old == info
+
+    def rewrite_frame_rows(self, key: str, episodes: Iterable[int], rows: Any) -> None:
+        """Recompute derived frame array `key` for `episodes` in place, `rows(start, stop)` giving the rows of
+        frames [start, stop); then clear their stale mark (one attrs write: a crash leaves them stale)."""
+        self._require_writable()
+        episodes = sorted(set(episodes))
+        for i in episodes:
+            fs = self.frame_slice(i)
+            for a in range(fs.start, fs.stop, FRAME_CHUNK):
+                b = min(a + FRAME_CHUNK, fs.stop)
+                self._write_rows(f"data/{key}", a, np.asarray(rows(a, b), dtype=self._arrays[f"data/{key}"].dtype))
+        derived = self._derived()
+        derived[key] = {**derived[key], "stale": sorted(set(self.stale(key)) - set(episodes))}
+        self._update_attrs(derived=derived)
+
+    def _update_attrs(self, **kv: Any) -> None:
+        """One atomic write of the root attrs with `kv` changed; an empty `repairing` journal and empty `stale`
+        marks are left out, so a repaired store's attrs equal the undamaged store's."""
+        root = {**self._g.attrs, **kv}
+        if not root.get("repairing"):
+            root.pop("repairing", None)
+        root["derived"] = {k: {a: v for a, v in e.items() if a != "stale" or v} for k, e in root["derived"].items()}
+        self._g.attrs.put(root)
+
+    def _rewrite_dir(self) -> Path:
+        return self.path.with_name(f".{self.path.name}.rewrite")
+
+    def add_checksums(self) -> list[str]:
+        """Rewrite every array written without the crc32c codec (`unchecked_arrays`) with it, values unchanged;
+        returns their names. Each is copied beside the store (`.NAME.rewrite/`), then swapped in by two renames;
+        `open` refuses a store whose swap a crash interrupted, and a rerun finishes it."""
+        self._require_writable()
+        self._truncate()  # rows past the commit record are not copied
+        root, done = self._rewrite_dir(), []
+        for name in self.unchecked_arrays:
+            arr, tmp, old = self._arrays[name], root / name, root / (name + ".old")
+            if not (tmp / ".complete").exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+                with zarr.config.set(_ZARR_CONFIG):
+                    new = zarr.create_array(tmp, shape=arr.shape, dtype=arr.metadata.data_type, chunks=arr.chunks,
+                                            fill_value=arr.fill_value, attributes=dict(arr.attrs), zarr_format=3,
+                                            **CODECS)
+                for a in range(0, arr.shape[0], arr.chunks[0]):
+                    new[a : a + arr.chunks[0]] = self._rows(name, a, min(a + arr.chunks[0], arr.shape[0]))
+                (tmp / ".complete").touch()
+            if (self.path / name).exists():
+                os.rename(self.path / name, old)
+            os.rename(tmp, self.path / name)
+            (self.path / name / ".complete").unlink()
+            shutil.rmtree(old, ignore_errors=True)
+            done.append(name)
+        shutil.rmtree(root, ignore_errors=True)
+        with zarr.config.set(_ZARR_CONFIG):
+            self._load()
+        return done
+
     # -- checks and summary ----------------------------------------------------------------------------
 
     def verify(self, bags_dir: str | os.PathLike | None = None, deep: bool = False) -> list[str]:
@@ -614,8 +749,8 @@ class EpisodeStore:
                             f"--repair`); run `dimwam collect --repair {self.path.parent}` to finish")
         damaged = self.damage(deep)
         problems += [self.refusal(d) for d in damaged]
-        if any(d.array.startswith("meta/") for d in damaged):
-            return problems  # no episode can be named
+        if self._repairing or any(d.array.startswith("meta/") for d in damaged):
+            return problems  # the journaled rows are not data yet; or no episode can be named
         if f and FRAME_STEP in self._time_base and not any(d.array == f"data/{FRAME_STEP}" for d in damaged):
             fstep = self._rows(f"data/{FRAME_STEP}", 0, f)
             for i in range(e):

@@ -3,7 +3,7 @@ issue 2)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 import typer
 
@@ -13,9 +13,9 @@ from stages.progress import Progress
 
 
 def collect(
-    task: List[str] = typer.Option(..., "--task", "-t", help="Task name; repeat it, or `all`."),
-    episodes: int = typer.Option(..., "--episodes", "-n", help="Episodes per task (before sharding by rank)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output dir: writes OUT/bags/<task>_<seed>/ and OUT/dataset.zarr."),
+    task: Optional[List[str]] = typer.Option(None, "--task", "-t", help="Task name; repeat it, or `all`."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", help="Episodes per task (before sharding by rank)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output dir: writes OUT/bags/<task>_<seed>/ and OUT/dataset.zarr."),
     seed: int = typer.Option(0, "--seed", help="First demonstration seed (seeds >= 1,000,000 are reserved for evaluation)."),
     workers: int = typer.Option(2, "--workers", "-w", help="Parallel simulator processes (0: in this process)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted collection in OUT to exactly N episodes."),
@@ -24,6 +24,9 @@ def collect(
     frame_stride: int = typer.Option(observation.FRAME_STRIDE, "--frame-stride", help="Render one frame every this many control steps."),
     balance: bool = typer.Option(False, "--balance", help="Choose seeds from --seed upward so that every answer "
                                  "(memory value) has an equal share of each task's episodes."),
+    repair: Optional[Path] = typer.Option(None, "--repair", help="Re-collect, in place and from their seeds, the "
+                                          "episodes of this collection dir whose chunks or bags are damaged "
+                                          "(see `dimwam info --deep`); then `dimwam encode` redoes their latents."),
 ):
     """Run the scripted expert of each task and record every episode.
 
@@ -32,8 +35,14 @@ def collect(
     (torchrun, Slurm arrays) each rank collects its share of the seeds into OUT/rank<r>/.
     """
     from pipeline.collect import collect as run
+    from pipeline.errors import DimwamError
     from pipeline.tasks import resolve_tasks, task_class
     from pipeline.tasks.base import EnvConfig
+
+    if repair is not None:
+        return _repair(repair, workers)
+    if not task or episodes is None or out is None:
+        raise DimwamError("collect needs --task, --episodes and --out (or --repair DIR to repair a collection)")
 
     tasks = resolve_tasks(task)
     rank, world = rank_world()
@@ -58,3 +67,17 @@ def collect(
     s = store.summary()
     typer.echo(f"{out}: {s['episodes']} episodes, {s['steps']} steps, {s['frames']} frames, "
                f"success {s['success_rate']:.0%}")
+
+
+def _repair(out: Path, workers: int) -> None:
+    from pipeline.collect import repair
+
+    with Progress(0, "repair", "ep") as progress:
+        report = repair(out, workers=workers, on_plan=lambda n: progress.plan(n, total=n),
+                        on_episode=lambda info: progress.advance(postfix={"task": info["task"], "seed": info["seed"]}))
+    n = len(report["episodes"])
+    typer.echo(f"{out}: {n} episodes re-collected" + (f" ({report['identical']} with unchanged info)" if n else
+                                                     " (nothing damaged)")
+               + (f"; checksums added to {len(report['checksums_added'])} arrays" if report["checksums_added"] else "")
+               + (f"; latents stale for {len(report['stale_latents'])} episodes: run `dimwam encode {out}`"
+                  if report["stale_latents"] else ""))

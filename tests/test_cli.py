@@ -239,12 +239,11 @@ def test_info_on_a_store_with_a_junk_chunk(cli, user_error, collected_copy, arra
     user_error(cli("info", collected_copy), "damaged", "dimwam collect")
 
 
-def test_info_on_a_store_missing_its_commit_chunk(cli, collected_copy):
-    """The commit record's chunk is gone (e.g. a copy interrupted): `info` exits 1 and names the problem."""
+def test_info_on_a_store_missing_its_commit_chunk(cli, user_error, collected_copy):
+    """The commit record's chunk is gone (e.g. a copy interrupted): no episode can be read, so `info` refuses the
+    store in one line naming the chunk (it used to read the fill value -1 as the record; issue 27)."""
     shutil.rmtree(collected_copy / STORE_NAME / "meta" / "episode_ends" / "c")
-    proc = cli("info", collected_copy)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert "problem" in proc.stdout and "meta/episode_ends" in proc.stdout, proc.stdout
+    user_error(cli("info", collected_copy), "meta/episode_ends chunk c/0 is missing", "dimwam collect")
 
 
 def test_info_on_a_store_with_a_missing_bag(cli, collected_copy):
