@@ -4,13 +4,15 @@ Every J control steps (J = the model's actions per segment: frame_stride × the 
 driver encodes the newest real camera frames, writes them to the model's KV cache and memory together with the J
 actions executed since the previous observation (`StreamingPolicy.observe`), then denoises the imagined next
 frame and the next J actions (`predict`) and executes those actions one per step. A policy whose `predict`
-returns more than J actions (the BC reference, dimwam/bc.py: a receding horizon of `execute` actions) still
-observes every segment's frame, and predicts again when its actions are used up. Memory is written only from
+returns more than J actions (the BC reference, dimwam/bc.py: a receding horizon of `execute` actions; the world
+action model with an action horizon: E·J of its J·H, model.flow.execute_segments) still observes every segment's
+frame, and predicts again when its actions are used up. Memory is written only from
 real observations; the imagined frame is only ever a cache entry for the current decision (dimwam/wam.py).
 
 What the model thought goes into the rollout's bag beside the demonstration topics:
   /prediction/<camera>/image/compressed  the imagined next frame, decoded by the encoder
-  /prediction/action                     the predicted action chunk (J, 8; the BC reference's whole chunk)
+  /prediction/action                     the predicted action chunk, whole (J·H, 8; the BC reference's `chunk`),
+                                         executed or not
   /memory/bank_<k>/time|mass|valid       per-bank slot timestamps, masses, validity (N,)
   /memory/tokens                         event tokens (K, N, D), every TOKENS_EVERY decisions and at the end
   /progress                              the progress head's distribution over B bins
@@ -66,7 +68,7 @@ class PolicyDriver:
             done = torch.from_numpy(np.stack(self.executed)[None]).float() if self.executed else None
             self.stream.observe(z, done)
             self.executed = []
-            if not self.queue:  # the world action model every segment (J actions); the BC reference every `execute`
+            if not self.queue:  # the world action model every E segments (E J actions); the BC reference every `execute`
                 latents, actions, extras = self.stream.predict(self.steps_video, self.steps_action, self.skip_video,
                                                                self.gen, self.noise_scale)
                 chunk = actions[0].cpu().numpy().astype(np.float64)
