@@ -295,3 +295,57 @@ def test_resumed_progress_bar_counts_only_this_runs_steps(encoded, tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     assert "2/4" in p.stderr and "0/4" not in p.stderr, p.stderr
 
+
+
+# -- damaged checkpoints (issue 27): one line naming the file, in every command that reads one ---------------
+
+
+@pytest.fixture(scope="module")
+def checkpoint(encoded, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ckpt") / "ck"
+    p = run_cli("train", encoded, "--out", out, "--preset", "debug", "--steps", 1)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return out
+
+
+def _truncate_weights(ck):
+    w = ck / "weights.safetensors"
+    w.write_bytes(w.read_bytes()[:1000])
+
+
+def _garble_config(ck):
+    (ck / "config.json").write_text('{"broken')
+
+
+def _weights_of_another_model(ck):
+    from safetensors.torch import save_file
+
+    state = load_file(str(ck / "weights.safetensors"))
+    state.pop(sorted(state)[0])
+    save_file(state, str(ck / "weights.safetensors"))
+
+
+DAMAGE = {"truncated weights": (_truncate_weights, "weights.safetensors cannot be read"),
+          "garbled config": (_garble_config, "config.json cannot be read"),
+          "weights that do not match the config": (_weights_of_another_model, "does not match the model")}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_checkpoint_is_refused_in_one_line_by_every_reader(encoded, checkpoint, tmp_path, damage):
+    from pipeline.errors import DimwamError
+    from pipeline.training import load_model
+
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpoint, ck)
+    make, needle = DAMAGE[damage]
+    make(ck)
+    assert_user_error(run_cli("replay", ck, "--task", "put_back_block", "-n", 1, "--out", tmp_path / "ev",
+                              "--workers", 0, "--no-bags"), needle, str(ck), "train again")
+    assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2, "--resume"),
+                      needle, str(ck))
+    with pytest.raises(DimwamError, match=needle):  # diagnostics/ and pipeline/teacher_forced.py load this way
+        load_model(ck)
+    # a save interrupted between its two renames left the previous checkpoint: the message points at it
+    shutil.copytree(checkpoint, ck.with_name("ck.old"))
+    with pytest.raises(DimwamError, match=r"previous checkpoint is kept in .*ck\.old"):
+        load_model(ck)
