@@ -319,6 +319,30 @@ def test_gripper_is_executed_binary_by_default_and_continuous_on_request(run, cl
         check_same_run([old], replace(job, binary_gripper=True), tmp_path)
 
 
+def test_action_horizon_policy_executes_E_segments_and_logs_the_whole_chunk(run, cli, tmp_path):
+    """A model trained with action horizon H = 4, executing E = 2 (16-action chunks, 8 executed): a decision every
+    E J control steps, each logging the whole chunk in /prediction/action, of which the first E J are what /action
+    shows executed (the gripper as its sign) and the rest are not."""
+    H, E = 4, 2
+    ck, out = tmp_path / "horizon", tmp_path / "eval"
+    proc = cli("train", run.data, "--out", ck, "--preset", "debug", "--steps", 1,
+               "--set", f"model.backbone.action_horizon={H}", "--set", f"model.flow.execute_segments={E}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    model = json.loads((ck / "config.json").read_text())["preset"]["model"]
+    assert (model["backbone"]["action_horizon"], model["flow"]["execute_segments"]) == (H, E)
+    proc = _replay(cli, ck, out, "--max-steps", MAX_STEPS)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    bag = out / "bags" / "horizon" / f"{TASK}_{SEEDS[0]:07d}"
+    chunks, executed = _arrays(bag, "/prediction/action"), np.stack(_arrays(bag, "/action"))
+    n = E * run.J
+    assert len(chunks) == -(-MAX_STEPS // n) and all(c.shape == (H * run.J, 8) for c in chunks)
+    assert executed.shape == (MAX_STEPS, 8)
+    for d, c in enumerate(chunks):
+        ran = executed[d * n:(d + 1) * n]
+        assert np.allclose(ran[:, :-1], c[:len(ran), :-1], atol=1e-5) and (ran[:, -1] == np.sign(c[:len(ran), -1])).all()
+    assert not np.allclose(executed[n:2 * n, :-1], chunks[0][n:2 * n, :-1], atol=1e-3)  # the chunk's tail never ran
+
+
 def test_one_out_builds_the_suite_table_and_refuses_mixed_runs(run, cli, user_error, tmp_path):
     """Replays of same-named models on another task into one OUT extend its tables (paper Table II: tasks as
     rows); a different checkpoint or sampling setting under a name already in OUT is refused, OUT untouched."""
