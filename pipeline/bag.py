@@ -59,6 +59,7 @@ MEMORY_TOKENS_TOPIC = "/memory/tokens"
 MEMORY_BANK_KINDS = ("time", "mass", "valid")  # memory_bank_topic(k, kind)
 PROGRESS_TOPIC = "/progress"
 PARTIAL_SUFFIX = ".partial"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first and last 8 bytes of every MCAP file (mcap spec, "Magic")
 IMAGE_FORMATS = ("jpeg", "png")
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
@@ -204,6 +205,10 @@ def bag_problem(path: str | os.PathLike, deep: bool = False) -> str | None:
     try:
         expected = _expected_topics(p / "metadata.yaml")
         with open(mcaps[0], "rb") as f:
+            f.seek(max(0, mcaps[0].stat().st_size - len(MCAP_MAGIC)))
+            if f.read() != MCAP_MAGIC:  # a complete MCAP file ends with its footer and the magic
+                return f"is truncated ({mcaps[0].name} does not end with the MCAP footer)"
+            f.seek(0)
             reader = make_reader(f, validate_crcs=True)
             summary = reader.get_summary()
             if summary is None:

@@ -14,6 +14,7 @@ from pipeline.bag import (
     BagReader,
     BagWriter,
     bag_name,
+    bag_problem,
     decode_array,
     decode_image,
     encode_image,
@@ -219,3 +220,20 @@ def test_memory_bank_topics_round_trip():
     assert parse_memory_bank_topic(memory_bank_topic(12, "valid")) == (12, "valid")
     for other in ("/memory/tokens", "/memory/bank_1/other", "/memory/bank_x/time", "/memory/bank_1/time/x"):
         assert parse_memory_bank_topic(other) is None
+
+
+def test_a_truncated_or_short_bag_is_not_complete(tmp_path):
+    """Issue 27: complete means the MCAP file ends with its footer and summary and has every topic metadata.yaml
+    lists; `deep` also reads every message and checks the counts."""
+    bag = _write_episode(tmp_path / "ep_3")
+    assert bag_problem(bag, deep=True) is None
+    mcap = bag / "ep_3.mcap"
+    whole = mcap.read_bytes()
+    mcap.write_bytes(whole[: len(whole) // 2])
+    assert "truncated" in bag_problem(bag) and not is_complete_bag(bag) and find_bags(tmp_path) == []
+    mcap.write_bytes(whole)
+    meta = bag / "metadata.yaml"
+    text = meta.read_text()
+    meta.write_text(text.replace(f"message_count: {N}\n", f"message_count: {N + 1}\n", 1))
+    assert bag_problem(bag) is None  # the counts need reading every message
+    assert "metadata.yaml counts" in bag_problem(bag, deep=True)

@@ -266,3 +266,55 @@ def test_an_interrupted_checksum_swap_is_refused_then_finished(tmp_path, monkeyp
     ep = EpisodeStore.open(tmp_path / "old.zarr").episode(0)
     assert np.array_equal(ep["action"], make_episode(0)[0]["action"])
     assert json.loads(json.dumps(ep["info"]))["seed"] == 1000
+
+
+# -- the commands on a real collection (the `collected` fixture: one episode per task) -------------------
+
+
+def _single_episode_chunk(store: EpisodeStore, array: str) -> tuple[int, int]:
+    """(chunk, episode) for a chunk of `array` whose rows all belong to one episode."""
+    arr = zarr_array(store, array)
+    c = arr.chunks[0]
+    for i in range(-(-store._committed_rows(array) // c)):
+        a, b = store._episodes_of(array, i * c, min((i + 1) * c, store._committed_rows(array)))
+        if a == b:
+            return i, a
+    raise AssertionError(f"no chunk of {array} lies within one episode")
+
+
+def _same_collection(a: Path, b: Path) -> None:
+    sa, sb = EpisodeStore.open(a / "dataset.zarr"), EpisodeStore.open(b / "dataset.zarr")
+    assert_same(snapshot(sa), snapshot(sb))
+    for bag in sorted((a / "bags").iterdir()):
+        for f in sorted(bag.iterdir()):
+            assert f.read_bytes() == (b / "bags" / bag.name / f.name).read_bytes(), f
+
+
+def test_a_missing_chunk_is_refused_by_the_readers_of_a_collection(cli, user_error, collected_copy):
+    (collected_copy / "dataset.zarr" / "data" / "action" / "c" / "0" / "0").unlink()
+    proc = cli("info", collected_copy)
+    assert proc.returncode == 1 and "data/action chunk c/0/0 is missing" in proc.stdout, proc.stdout
+    for args in (("audit", collected_copy), ("encode", collected_copy, "--preset", "debug"),
+                 ("collect", "--task", "all", "-n", 1, "--out", collected_copy, "--resume")):
+        user_error(cli(*args), "data/action chunk c/0/0 is missing", f"dimwam collect --repair {collected_copy}")
+
+
+def test_a_corrupt_chunk_and_a_truncated_bag_are_named_and_repaired(cli, collected, collected_copy):
+    out = collected_copy
+    store = EpisodeStore.open(out / "dataset.zarr")
+    chunk, ep = _single_episode_chunk(store, "data/image_head")
+    flip_byte(chunk_file(store, "data/image_head", chunk))
+    bag = out / "bags" / store.infos()[ep]["bag"]
+    mcap = next(bag.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    proc = cli("info", out)  # presence: the bag's missing summary shows, the flipped bit needs decoding
+    assert proc.returncode == 1 and f"episode {ep}: bag {bag} is truncated" in proc.stdout, proc.stdout
+    assert "image_head" not in proc.stdout
+    proc = cli("info", out, "--deep")
+    assert proc.returncode == 1 and f"data/image_head chunk c/{chunk}/0/0/0 is corrupt" in proc.stdout, proc.stdout
+    assert f"(episode {ep})" in proc.stdout and "2 problem(s)" in proc.stdout
+    proc = cli("collect", "--repair", out, "--workers", 0)
+    assert proc.returncode == 0 and "1 episodes re-collected (1 with unchanged info)" in proc.stdout, proc.stderr
+    proc = cli("info", out, "--deep")
+    assert proc.returncode == 0 and "verify    ok" in proc.stdout, proc.stdout
+    _same_collection(collected, out)  # bit-identical arrays, attrs and bags

@@ -349,3 +349,28 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_by_every_reader(encoded, ch
     shutil.copytree(checkpoint, ck.with_name("ck.old"))
     with pytest.raises(DimwamError, match=r"previous checkpoint is kept in .*ck\.old"):
         load_model(ck)
+
+
+# -- damaged dataset chunks (issue 27): train and encode refuse them in one line --------------------------
+
+
+@pytest.mark.parametrize("array,how,commands", [("data/action", "corrupt", ["train"]),
+                                                ("data/latent", "missing", ["train", "encode"]),
+                                                ("data/image_head", "corrupt", ["encode"])])
+def test_train_and_encode_refuse_a_damaged_chunk_in_one_line(encoded, tmp_path, array, how, commands):
+    """Both refuse any missing chunk (a listing, before work starts) and a corrupt one in what they read (train
+    reads actions and latents, encode the images)."""
+    d = tmp_path / "d"
+    shutil.copytree(encoded, d)
+    chunk = next(p for p in sorted((d / "dataset.zarr" / array / "c").rglob("*")) if p.is_file())
+    if how == "missing":
+        chunk.unlink()
+    else:
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2] ^= 0x01  # one flipped bit: the crc32c codec fails the read
+        chunk.write_bytes(bytes(data))
+    argv = {"train": ("train", d, "--out", tmp_path / "ck", "--preset", "debug", "--steps", 1),
+            "encode": ("encode", d, "--preset", "debug", "--force")}
+    for args in (argv[c] for c in commands):
+        assert_user_error(run_cli(*args), f"{array} chunk", how, f"dimwam collect --repair {d}")
+    assert not (tmp_path / "ck").exists()
