@@ -988,6 +988,11 @@ def test_action_horizon_and_executed_segments_are_checked_in_one_line():
     assert (p.model.backbone.chunk_actions, p.model.flow.execute_segments) == (16, 2)
     d = get_preset("debug")
     assert (d.model.backbone.action_horizon, d.model.flow.execute_segments) == (1, 1)
+    from dimwam.config import Preset, config_from_dict, config_to_dict
+
+    old = config_to_dict(d)  # a checkpoint's config from before the two fields: H = E = 1
+    del old["model"]["backbone"]["action_horizon"], old["model"]["flow"]["execute_segments"]
+    assert config_from_dict(Preset, old) == d
     for bad, needle in [(["model.backbone.action_horizon=0"], "action_horizon must be >= 1, got 0"),
                         (["model.flow.execute_segments=0"], "execute_segments must be >= 1, got 0"),
                         (["model.backbone.action_horizon=2", "model.flow.execute_segments=3"],
