@@ -330,7 +330,8 @@ DAMAGE = {"truncated weights": (_truncate_weights, "weights.safetensors cannot b
           "weights that do not match the config": (_weights_of_another_model, "does not match the model")}
 
 
-@pytest.mark.parametrize("damage", DAMAGE)
+@pytest.mark.parametrize("damage", [d if d == "truncated weights" else pytest.param(d, marks=pytest.mark.slow)
+                                    for d in DAMAGE])  # the fast tier runs the commands on one kind of damage
 def test_a_damaged_checkpoint_is_refused_in_one_line_by_every_reader(encoded, checkpoint, tmp_path, damage):
     from pipeline.errors import DimwamError
     from pipeline.training import load_model
@@ -345,6 +346,24 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_by_every_reader(encoded, ch
                       needle, str(ck))
     with pytest.raises(DimwamError, match=needle):  # diagnostics/ and pipeline/teacher_forced.py load this way
         load_model(ck)
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_checkpoint_is_refused_by_load_model_and_resume(encoded, checkpoint, tmp_path, damage):
+    """In-process, every kind of damage: what replay's workers and `train --resume` call."""
+    from pipeline.errors import DimwamError
+    from pipeline.training import load_model, train
+
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpoint, ck)
+    make, needle = DAMAGE[damage]
+    make(ck)
+    with pytest.raises(DimwamError, match=needle) as err:
+        load_model(ck)
+    assert "\n" not in str(err.value) and "no earlier copy is kept" in str(err.value)
+    preset, episodes, run = _prepare(encoded)
+    with pytest.raises(DimwamError, match=needle):
+        train(ck, preset, episodes, run, steps=2, resume=True, checkpoint_every=100)
     # a save interrupted between its two renames left the previous checkpoint: the message points at it
     shutil.copytree(checkpoint, ck.with_name("ck.old"))
     with pytest.raises(DimwamError, match=r"previous checkpoint is kept in .*ck\.old"):
@@ -354,7 +373,7 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_by_every_reader(encoded, ch
 # -- damaged dataset chunks (issue 27): train and encode refuse them in one line --------------------------
 
 
-@pytest.mark.parametrize("array,how,commands", [("data/action", "corrupt", ["train"]),
+@pytest.mark.parametrize("array,how,commands", [pytest.param("data/action", "corrupt", ["train"], marks=pytest.mark.slow),
                                                 ("data/latent", "missing", ["train", "encode"]),
                                                 ("data/image_head", "corrupt", ["encode"])])
 def test_train_and_encode_refuse_a_damaged_chunk_in_one_line(encoded, tmp_path, array, how, commands):
