@@ -179,8 +179,8 @@ def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
     rows = summarize(outcomes)
     (out / "results.json").write_text(json.dumps({"rollouts": outcomes, "rows": rows}, indent=1))
     buf = io.StringIO()
-    fields = ["model", "task", "tmc", "handover", "n", "sr", "sr_lo", "sr_hi", "ssr", "choice_acc", "choice_lo",
-              "choice_hi", "chance"]
+    fields = ["model", "task", "tmc", "n", "sr", "sr_lo", "sr_hi", "ssr", "choice_acc", "chance",  # as before
+              "handover", "choice_lo", "choice_hi"]  # added for handover runs (issue 23)
     w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
     w.writerows(rows)
