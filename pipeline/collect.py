@@ -157,10 +157,7 @@ def repair(out: Path, workers: int = 1, on_plan: Callable[[int], None] | None = 
         damaged = store.damage(deep=True)
         if meta := [d for d in damaged if d.array.startswith("meta/")]:
             raise DimwamError(store.refusal(meta[0]))
-        episodes = set(store.repairing) | set(store.bag_problems(out / BAGS_NAME, deep=True))
-        for d in damaged:
-            if not d.derived:
-                episodes |= set(range(d.episodes[0], d.episodes[1] + 1))
+        episodes = store.to_recollect(damaged) | set(store.bag_problems(out / BAGS_NAME, deep=True))
         store.begin_repair(episodes, damaged)
         infos, env_config = store.infos(), store.attrs["env_config"]
         index, jobs = {}, []

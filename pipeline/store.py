@@ -26,6 +26,14 @@ Derived frame arrays (`latent`, written by `dimwam encode`) are written whole by
 only then listed in the root attribute `derived` together with their attrs (e.g. `encoder_id`), in one
 atomic attrs write: a crash mid-encode leaves no encoder_id and the latents count as absent.
 
+Integrity (issue 27; docs/design.md, "Data"). Every array is written with the crc32c codec after zstd and with
+every chunk stored, even an all-fill one, so a missing chunk file or a flipped bit is damage, never data: each
+read checks that its chunks exist and refuses (StoreError, one line naming the array, the chunk, its episodes
+and `dimwam collect --repair`) a missing or undecodable one; `damage()` lists them all (`deep`: by decoding).
+A repair rewrites episodes in place under a journal (root attr `repairing`, listed while unfinished) and marks
+derived arrays `stale` for them (in `derived`); readers refuse journaled rows. Stores written before the
+checksums keep their codecs (`unchecked_arrays`) until `add_checksums` rewrites them.
+
 Single writer: one process appends at a time (the collector's parent); any number may read.
 """
 
@@ -74,6 +82,10 @@ class Damage(NamedTuple):
     problem: str  # "missing" or "corrupt (<the decoder's complaint>)"
     episodes: tuple[int, int]  # first and last committed episode with rows in it
     derived: bool  # in a derived array (latents): recomputed by `dimwam encode`, not re-collected
+
+    @property
+    def covered(self) -> range:
+        return range(self.episodes[0], self.episodes[1] + 1)
 
 
 _json_default = json_default
@@ -203,8 +215,8 @@ class EpisodeStore:
             self._time_base[key] = tb
         self._ends = self._frame_ends = np.zeros(0, np.int64)  # until read: chunk checks below need them
         self._repairing = set(self._g.attrs.get("repairing") or [])
-        n = self._arrays["meta/episode_ends"].shape[0]
-        if n and (n - 1) % META_CHUNK == 0 and self._chunk_damage("meta/episode_ends", (n - 1) // META_CHUNK, False):
+        n, c = self._arrays["meta/episode_ends"].shape[0], self._arrays["meta/episode_ends"].chunks[0]
+        if n and (n - 1) % c == 0 and self._chunk_damage("meta/episode_ends", (n - 1) // c, False):
             n -= 1  # a kill between the resize and the write of a commit entry that starts a new chunk
         ends = self._rows("meta/episode_ends", 0, n)
         if n and ends[-1] < 0:  # a kill between the resize and the write of the commit entry
@@ -613,6 +625,11 @@ class EpisodeStore:
         """Episodes an unfinished `dimwam collect --repair` still has to re-collect (the repair journal)."""
         return sorted(self._repairing)
 
+    def to_recollect(self, damaged: Iterable[Damage]) -> set[int]:
+        """The episodes a repair must collect again: those journaled, and those with rows in a damaged chunk of
+        a collected array (damage to a derived array is recomputed, not re-collected)."""
+        return self._repairing | {i for d in damaged if not d.derived for i in d.covered}
+
     def begin_repair(self, episodes: Iterable[int], damaged: Iterable[Damage] = ()) -> None:
         """Start re-making `episodes` in place: journal them (root attr `repairing`) and mark every derived
         array stale for them, in one atomic attrs write; then delete the `damaged` chunk files, so that the
@@ -623,7 +640,7 @@ class EpisodeStore:
         journal = self._repairing | {int(i) for i in episodes}
         derived = self._derived()
         for key, entry in derived.items():
-            hit = {i for d in damaged if d.array == f"data/{key}" for i in range(d.episodes[0], d.episodes[1] + 1)}
+            hit = {i for d in damaged if d.array == f"data/{key}" for i in d.covered}
             if stale := set(entry.get("stale") or []) | journal | hit:
                 derived[key] = {**entry, "stale": sorted(stale)}
         self._update_attrs(repairing=sorted(journal), derived=derived)

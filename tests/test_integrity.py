@@ -82,10 +82,7 @@ def repair_in_place(store: EpisodeStore) -> list[int]:
     """What `dimwam collect --repair` does (pipeline/collect.py), with `make_episode` as the re-collection and the
     latents recomputed as `dimwam encode` would."""
     damaged = store.damage(deep=True)
-    episodes = set(store.repairing)
-    for d in damaged:
-        if not d.derived:
-            episodes |= set(range(d.episodes[0], d.episodes[1] + 1))
+    episodes = store.to_recollect(damaged)
     store.begin_repair(episodes, damaged)
     for i in sorted(episodes):
         store.rewrite_episode(i, *make_episode(i))
@@ -173,9 +170,8 @@ def test_a_repair_that_comes_back_different_is_refused(full):
 KILL_SCRIPT = """
 import os, signal, sys
 sys.path.insert(0, {root!r})
-import pipeline.store as sm
-from pipeline.store import EpisodeStore, LATENT
-from tests.test_integrity import make_episode, latents
+from pipeline.store import EpisodeStore
+from tests.test_integrity import repair_in_place
 n, calls = int(sys.argv[1]), [0]
 real = EpisodeStore._write_rows
 def dying(self, name, start, values):
@@ -184,13 +180,7 @@ def dying(self, name, start, values):
         os.kill(os.getpid(), signal.SIGKILL)
     real(self, name, start, values)
 EpisodeStore._write_rows = dying
-s = EpisodeStore.open(sys.argv[2], mode="a")
-damaged = s.damage(deep=True)
-episodes = set(s.repairing) | {{i for d in damaged for i in range(d.episodes[0], d.episodes[1] + 1)}}
-s.begin_repair(episodes, damaged)
-for i in sorted(episodes):
-    s.rewrite_episode(i, *make_episode(i))
-s.rewrite_frame_rows(LATENT, s.stale(LATENT), lambda a, b: latents(s)[a:b])
+repair_in_place(EpisodeStore.open(sys.argv[2], mode="a"))
 print("done", calls[0])
 """
 

@@ -330,16 +330,22 @@ DAMAGE = {"truncated weights": (_truncate_weights, "weights.safetensors cannot b
           "weights that do not match the config": (_weights_of_another_model, "does not match the model")}
 
 
+def _damaged_copy(checkpoint, tmp_path, damage):
+    """A copy of the checkpoint with `damage` done to it, and the words its refusal must contain."""
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpoint, ck)
+    make, needle = DAMAGE[damage]
+    make(ck)
+    return ck, needle
+
+
 @pytest.mark.parametrize("damage", [d if d == "truncated weights" else pytest.param(d, marks=pytest.mark.slow)
                                     for d in DAMAGE])  # the fast tier runs the commands on one kind of damage
 def test_a_damaged_checkpoint_is_refused_in_one_line_by_every_reader(encoded, checkpoint, tmp_path, damage):
     from pipeline.errors import DimwamError
     from pipeline.training import load_model
 
-    ck = tmp_path / "ck"
-    shutil.copytree(checkpoint, ck)
-    make, needle = DAMAGE[damage]
-    make(ck)
+    ck, needle = _damaged_copy(checkpoint, tmp_path, damage)
     assert_user_error(run_cli("replay", ck, "--task", "put_back_block", "-n", 1, "--out", tmp_path / "ev",
                               "--workers", 0, "--no-bags"), needle, str(ck), "train again")
     assert_user_error(run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 2, "--resume"),
@@ -354,10 +360,7 @@ def test_a_damaged_checkpoint_is_refused_by_load_model_and_resume(encoded, check
     from pipeline.errors import DimwamError
     from pipeline.training import load_model, train
 
-    ck = tmp_path / "ck"
-    shutil.copytree(checkpoint, ck)
-    make, needle = DAMAGE[damage]
-    make(ck)
+    ck, needle = _damaged_copy(checkpoint, tmp_path, damage)
     with pytest.raises(DimwamError, match=needle) as err:
         load_model(ck)
     assert "\n" not in str(err.value) and "no earlier copy is kept" in str(err.value)
