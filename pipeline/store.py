@@ -561,6 +561,10 @@ class EpisodeStore:
             fix = f"run `dimwam collect --repair {out}` to re-collect them"
         return f"{self.path} is damaged: {d.array} chunk {d.chunk} is {d.problem} ({eps}); {fix}"
 
+    def _unfinished_repair(self, episodes: list[int]) -> str:
+        return (f"{self.path}: episodes {episodes} are being repaired (an interrupted `dimwam collect --repair`); "
+                f"run `dimwam collect --repair {self.path.parent}` to finish")
+
     def _rows(self, name: str, start: int, stop: int) -> np.ndarray:
         """Rows [start, stop) of array `name`, refusing (StoreError, one line) a missing or undecodable chunk
         instead of returning zarr's fill value or its codec's traceback."""
@@ -570,8 +574,7 @@ class EpisodeStore:
         if name.startswith("data/") and self._repairing:
             a, b = self._episodes_of(name, start, stop)
             if pending := sorted(self._repairing & set(range(a, b + 1))):
-                raise StoreError(f"{self.path}: episodes {pending} are being repaired (an interrupted "
-                                 f"`dimwam collect --repair`); run `dimwam collect --repair {self.path.parent}` to finish")
+                raise StoreError(self._unfinished_repair(pending))
         chunks = range(start // arr.chunks[0], (stop - 1) // arr.chunks[0] + 1)
         for i in chunks:
             if d := self._chunk_damage(name, i, deep=False):
@@ -602,8 +605,7 @@ class EpisodeStore:
     def require_intact(self) -> None:
         """Refuse (StoreError, one line) a store with a missing chunk or an unfinished repair; a stat per chunk."""
         if self._repairing:
-            raise StoreError(f"{self.path}: episodes {sorted(self._repairing)} are being repaired (an interrupted "
-                             f"`dimwam collect --repair`); run `dimwam collect --repair {self.path.parent}` to finish")
+            raise StoreError(self._unfinished_repair(sorted(self._repairing)))
         if found := self.damage():
             more = f" (and {len(found) - 1} more damaged chunks: `dimwam info` lists them)" if len(found) > 1 else ""
             raise StoreError(self.refusal(found[0]) + more)
@@ -627,8 +629,10 @@ class EpisodeStore:
 
     def to_recollect(self, damaged: Iterable[Damage]) -> set[int]:
         """The episodes a repair must collect again: those journaled, and those with rows in a damaged chunk of
-        a collected array (damage to a derived array is recomputed, not re-collected)."""
-        return self._repairing | {i for d in damaged if not d.derived for i in d.covered}
+        a collected array (damage to a derived array is recomputed, not re-collected; to the commit record, meta/*,
+        it cannot be repaired: the seeds are in it)."""
+        collected = (d for d in damaged if d.array.startswith("data/") and not d.derived)
+        return self._repairing | {i for d in collected for i in d.covered}
 
     def begin_repair(self, episodes: Iterable[int], damaged: Iterable[Damage] = ()) -> None:
         """Start re-making `episodes` in place: journal them (root attr `repairing`) and mark every derived
@@ -762,8 +766,7 @@ class EpisodeStore:
         if problems:
             return problems
         if self._repairing:
-            problems.append(f"episodes {sorted(self._repairing)} are being repaired (an interrupted `dimwam collect "
-                            f"--repair`); run `dimwam collect --repair {self.path.parent}` to finish")
+            problems.append(self._unfinished_repair(sorted(self._repairing)))
         damaged = self.damage(deep)
         problems += [self.refusal(d) for d in damaged]
         if self._repairing or any(d.array.startswith("meta/") for d in damaged):

@@ -308,3 +308,15 @@ def test_a_corrupt_chunk_and_a_truncated_bag_are_named_and_repaired(cli, collect
     proc = cli("info", out, "--deep")
     assert proc.returncode == 0 and "verify    ok" in proc.stdout, proc.stdout
     _same_collection(collected, out)  # bit-identical arrays, attrs and bags
+
+
+@pytest.mark.parametrize("array", ["meta/seed", "meta/info"])
+def test_a_damaged_commit_record_is_refused_and_not_repaired(full, array):
+    """meta/* holds the seeds a repair would need: refused in one line (replay's training-seed guard reads
+    meta/seed), and `--repair` says the dataset must be collected again."""
+    chunk_file(full, array, 0).unlink()
+    s = EpisodeStore.open(full.path)
+    with pytest.raises(StoreError, match=f"{array} chunk c/0 is missing.*re-create the dataset") as err:
+        s.seeds() if array == "meta/seed" else s.infos()
+    assert "\n" not in str(err.value)
+    assert s.to_recollect(s.damage()) == set()  # nothing to re-collect: pipeline.collect.repair refuses it
