@@ -91,9 +91,7 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
     model.freeze()
     report = {"encoder": str(enc_path), "encoder_id": model.encoder_id, "stores": {}}
     done = {s.path: s.has(LATENT) and s.attrs.get("encoder_id") == model.encoder_id and not force for s in stores}
-    # after `dimwam collect --repair`: only the repaired episodes' latents are redone (same encoder, no --force)
-    stale = {s.path: s.stale(LATENT) if s.attrs.get("encoder_id") == model.encoder_id and not force else []
-             for s in stores}
+    stale = {s.path: [] if force else _redo_only(s, model.encoder_id) for s in stores}
     todo = {s.path: sum(len(range(*s.frame_slice(i).indices(s.n_frames))) for i in stale[s.path]) if stale[s.path]
             else 0 if done[s.path] else s.n_frames for s in stores}
     if on_plan is not None:
@@ -124,6 +122,15 @@ def encode_datasets(dirs: list[Path], preset: str = "default", encoder: Path | N
         report["stores"][str(s.path)] = psnr(model, s)
         log(f"{s.path}: {s.n_frames} frames encoded, reconstruction PSNR {report['stores'][str(s.path)]:.1f} dB")
     return report
+
+
+def _redo_only(store: EpisodeStore, encoder_id: str) -> list[int]:
+    """The episodes whose latents alone need encoding after `dimwam collect --repair` marked them stale; none
+    (encode everything) if the store's latents are from another encoder or episodes were appended since."""
+    stale = store.stale(LATENT)
+    if not stale or store.attrs.get("encoder_id") != encoder_id or store.array(LATENT).shape[0] != store.n_frames:
+        return []
+    return stale
 
 
 def psnr(model, store: EpisodeStore, n: int = 256) -> float:

@@ -396,3 +396,24 @@ def test_train_and_encode_refuse_a_damaged_chunk_in_one_line(encoded, tmp_path, 
     for args in (argv[c] for c in commands):
         assert_user_error(run_cli(*args), f"{array} chunk", how, f"dimwam collect --repair {d}")
     assert not (tmp_path / "ck").exists()
+
+
+def test_repair_of_damaged_latents_reencodes_only_their_episodes(encoded, tmp_path):
+    """A missing latent chunk: `collect --repair` re-collects nothing and marks its episodes stale; `encode` then
+    redoes just those frames, and the latents equal the undamaged ones bit for bit."""
+    from pipeline.store import LATENT, EpisodeStore
+
+    d = tmp_path / "d"
+    shutil.copytree(encoded, d)
+    (d / "dataset.zarr" / "data" / LATENT / "c" / "0" / "0" / "0" / "0" / "0").unlink()
+    p = run_cli("collect", "--repair", d, "--workers", 0)
+    assert p.returncode == 0 and "0 episodes re-collected" in p.stdout and "latents stale for" in p.stdout, p.stderr
+    s = EpisodeStore.open(d / "dataset.zarr")
+    stale = s.stale(LATENT)
+    assert stale and not s.has(LATENT)
+    assert_user_error(run_cli("train", d, "--out", tmp_path / "ck", "--preset", "debug"), "stale", "dimwam encode")
+    p = run_cli("encode", d, "--preset", "debug")
+    assert p.returncode == 0 and f"of the repaired episodes {stale} re-encoded" in p.stdout + p.stderr, p.stderr
+    a, b = EpisodeStore.open(encoded / "dataset.zarr"), EpisodeStore.open(d / "dataset.zarr")
+    assert b.has(LATENT) and b.stale(LATENT) == [] and (a.read(LATENT) == b.read(LATENT)).all()
+    assert a.attrs == b.attrs
