@@ -41,18 +41,6 @@ def read_json(file: Path, lines: bool = False, remake: str = RETRAIN):
         raise damaged_checkpoint(Path(file), f"cannot be read ({type(exc).__name__}: {exc})", remake) from None
 
 
-def check_weights(file: Path, remake: str = RETRAIN) -> None:
-    """Refuse a weights file whose safetensors header is unreadable or promises more bytes than the file holds
-    (a truncated file), without reading the tensors."""
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(file), "pt"):
-            pass
-    except Exception as exc:  # noqa: BLE001 - SafetensorError, OSError
-        raise damaged_checkpoint(Path(file), f"cannot be read ({type(exc).__name__}: {exc})", remake) from None
-
-
 def load_weights(model, path: Path, remake: str = RETRAIN) -> None:
     """Load checkpoint dir `path`'s weights.safetensors into `model`, refusing in one line (`damaged_checkpoint`)
     a file that does not parse (truncated) or weights that do not fit the model its config.json describes."""

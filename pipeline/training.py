@@ -30,7 +30,7 @@ import torch
 from safetensors.torch import save_file
 
 from dimwam.config import config_from_dict, config_to_dict
-from pipeline.artifacts import atomic_dir, check_weights, damaged_checkpoint, load_weights, read_json
+from pipeline.artifacts import atomic_dir, damaged_checkpoint, load_weights, read_json
 from pipeline.dataset import Episode, action_bounds
 from pipeline.errors import DimwamError
 from pipeline.lock import LOCK_NAME, exclusive
@@ -151,10 +151,9 @@ def read_checkpoint_config(path: Path) -> dict:
     if not (Path(path) / "weights.safetensors").exists() or not cfg_file.exists():
         raise DimwamError(f"{path} is not a checkpoint (needs weights.safetensors and config.json); "
                           "train one with `dimwam train DIR --out CKPT`")
-    check_weights(Path(path) / "weights.safetensors")  # a truncated file is refused before any work starts
     cfg = read_json(cfg_file)
-    if not isinstance(cfg, dict) or not all(k in cfg for k in ("preset", "run", "step")):
-        raise damaged_checkpoint(cfg_file, "lacks the preset, run or step entries")
+    if not isinstance(cfg, dict):
+        raise damaged_checkpoint(cfg_file, "does not hold a JSON object")
     if cfg.get("schema_version", 0) > CKPT_SCHEMA:
         raise DimwamError(f"{path} was written by a newer dimwam (checkpoint schema {cfg['schema_version']} > "
                           f"{CKPT_SCHEMA}); upgrade dimwam")
