@@ -84,14 +84,21 @@ def run_jobs(handler: str, jobs: Iterable[tuple[Any, Any]], workers: int = 1,
              worker_env: dict | None = None) -> Iterator[tuple[Any, Any]]:
     """Run `(key, job)` pairs with `handler`; yield `(key, result)` as each finishes.
 
-    `workers=0` runs in this process (no crash isolation; for debugging and fast tests).
+    `workers=0` runs in this process (no crash isolation; for debugging and fast tests), with its BLAS and OpenMP
+    pools held to one thread per job as a worker's are: numpy's BLAS rounds differently with more threads (the
+    expert's IK moved eef_pos by 1e-12 at the default 2 threads, measured), and a demonstration must be the same
+    bit for bit however it was collected (`dimwam collect --repair` redoes an episode in another process).
     """
     jobs = deque(jobs)
     if workers <= 0:
+        from threadpoolctl import threadpool_limits
+
         fn, cache = _resolve(handler), {}
         while jobs:
             key, job = jobs.popleft()
-            yield key, fn(job, cache)
+            with threadpool_limits(limits=1):
+                result = fn(job, cache)
+            yield key, result
         return
     ctx = mp.get_context("spawn")  # fork after EGL/OpenMP initialisation is unsafe
     env = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **(worker_env or {})}  # one core per worker (notes)
