@@ -229,7 +229,8 @@ def _same_rollout(a: dict, b: dict) -> bool:
     return all(a.get(k) == b.get(k) for k in ("checkpoint", "success", "stages_done"))
 
 
-def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: list[str] | None = None) -> list[dict]:
+def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: list[str] | None = None,
+               handover: str | None = None, filter_handover: bool = False) -> list[dict]:
     """The rollouts of several replay runs (output dirs or their rollouts.jsonl) as one run in `out`:
     OUT/rollouts.jsonl, then the tables (`pipeline.results.write_results`). Runs of different tasks, seeds or
     machines merge into one suite table; a rollout (model, task, seed) in two sources must be the same record
@@ -237,7 +238,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
 
     by_source: each model is named after its run ("dimwam@RUN", `source_label`), so that runs of the same models
     trained again (another training seed or dataset) sit side by side instead of being refused. tasks: keep only
-    these tasks' rollouts. An OUT that already holds rollouts is rewritten only if every one of them is among the
+    these tasks' rollouts; filter_handover: only those whose handover point is `handover` (None: full-task). An OUT that already holds rollouts is rewritten only if every one of them is among the
     merged records (a rerun of the same merge, or OUT named among the sources), so nothing in it is lost."""
     from pipeline.results import write_results
 
@@ -253,7 +254,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
             raise DimwamError(f"{src}: no {ROLLOUTS} there; give replay output dirs (the --out of `dimwam replay`) "
                               f"or their {ROLLOUTS} files")
         for rec in read_rollouts(path):
-            if tasks and rec["task"] not in tasks:
+            if (tasks and rec["task"] not in tasks) or (filter_handover and rec.get("handover") != handover):
                 continue
             if by_source:
                 rec = {**rec, "model": f"{rec['model']}@{label}"}
@@ -268,6 +269,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
             merged[key] = (rec, path)
     if not merged:
         what = f" of {', '.join(tasks)}" if tasks else ""
+        what += f" with handover {handover or 'none'}" if filter_handover else ""
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
     if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged

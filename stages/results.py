@@ -14,6 +14,8 @@ def results(
     by_source: bool = typer.Option(False, "--by-source", help="Name each model after its run (dimwam@RUN), to set "
                                    "trainings of the same models side by side (e.g. training seeds)."),
     task: Optional[List[str]] = typer.Option(None, "--task", help="Keep only this task's rollouts (repeatable)."),
+    handover: Optional[str] = typer.Option(None, "--handover", help="Keep only the rollouts of this handover point "
+                                           "(`decision`, `stage:N`; `none`: the full-task rollouts)."),
 ):
     """Merge the rollouts of several `dimwam replay` runs and write the tables over all of them.
 
@@ -29,6 +31,11 @@ def results(
     """
     from pipeline.evaluate import merge_runs
 
-    records = merge_runs(sources, out, by_source=by_source, tasks=task or None)
+    if handover not in (None, "none"):
+        from pipeline.handover import Handover
+
+        handover = Handover.parse(handover).point
+    records = merge_runs(sources, out, by_source=by_source, tasks=task or None,
+                         handover=None if handover == "none" else handover, filter_handover=handover is not None)
     typer.echo(f"{len(records)} rollouts from {len(sources)} source(s) -> {out}", err=True)
     typer.echo((out / "results.md").read_text())

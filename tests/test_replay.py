@@ -761,3 +761,9 @@ def test_handover_run_is_recorded_bagged_and_tabulated_apart(run, cli, tmp_path)
     proc = cli("results", out, "--out", tmp_path / "merged")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "| lingbot | put_back_block | decision | 1 | 1 |" in (tmp_path / "merged" / "results.md").read_text()
+    # --handover keeps one kind: the handover runs alone, or (none) the full-task ones
+    for point, want in (("decision", {"decision"}), ("none", {None})):
+        proc = cli("results", out, "--handover", point, "--out", tmp_path / point)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert {r.get("handover") for r in _rollouts(tmp_path / point)} == want
+    assert "## Full-task" not in (tmp_path / "decision" / "results.md").read_text()
