@@ -711,6 +711,7 @@ def test_handover_prefix_is_the_experts_and_the_memory_is_what_observe_builds(ru
     assert int(got.valid.sum()) > 0
 
 
+@pytest.mark.slow  # the default tier's CLI handover test runs the memory-free baseline too
 def test_handover_works_for_a_memory_free_model(run, one_thread):
     driver, rec, _, _, _ = _handover_rollout(run, run.base, extra_segments=1)
     assert driver.handover_step is not None and driver.memory_at_handover is None
