@@ -232,3 +232,30 @@ def test_put_back_block_counts_its_stages_only_in_the_instructions_order():
     assert env.mat_under_block() == env.variant["start_mat"]
     assert rec.info["stages_done"] == 1 and not rec.info["success"]
     env.close()
+
+
+def test_rearrange_blocks_counts_the_press_only_before_the_block_goes_to_the_middle():
+    """The same hole as put_back_block's (issue 28): first move, then the block from the start mat to the middle,
+    then the press. The press counts only while that block is still on its mat, so that is one stage."""
+    from pipeline.tasks import expert as ex
+    from pipeline.tasks.rearrange_blocks import HALF, MATS, MIDDLE
+
+    env = make_task("rearrange_blocks")
+
+    def out_of_order():
+        c = ex.Cursor(env)
+        yield from ex.pick(c, env.body_pos("moved")[:2], HALF, ex.block_yaw(env.body_quat_xyzw("moved")))
+        yield from ex.place(c, MATS[env.empty_mat], HALF, surface=0.004)
+        yield from ex.pick(c, env.body_pos("first")[:2], HALF, ex.block_yaw(env.body_quat_xyzw("first")))
+        yield from ex.place(c, MIDDLE, HALF, surface=0.004)
+        top, _ = env.button_zone("button")
+        yield from ex.press(c, top)
+        yield from ex.gripper(c, ex.GRIPPER_OPEN)
+        yield from ex.home(c, env)
+
+    env.expert = out_of_order
+    rec = run_episode(env, 3, ExpertDriver(), render=False)
+    assert rec.info["events"] and rec.info["events"][-1][1] == "press:button"
+    assert env.block_on("first", "middle") and env.block_on("moved", f"mat{env.empty_mat}")
+    assert rec.info["stages_done"] == 1 and not rec.info["success"]
+    env.close()
