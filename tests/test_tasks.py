@@ -206,31 +206,42 @@ def test_expert_100_seeds(name):
     assert min(gaps) > window_steps(name), f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"
 
 
+def _out_of_order(name, moves):
+    """One camera-less episode of task `name` whose expert makes `moves(env, cursor)` and only then presses the
+    button and goes home: (the episode's info, the env after it). The caller closes the env."""
+    from pipeline.tasks import expert as ex
+
+    env = make_task(name)
+
+    def expert():
+        c = ex.Cursor(env)
+        yield from moves(env, c)
+        top, _ = env.button_zone("button")
+        yield from ex.press(c, top)
+        yield from ex.gripper(c, ex.GRIPPER_OPEN)
+        yield from ex.home(c, env)
+
+    env.expert = expert
+    rec = run_episode(env, 3, ExpertDriver(), render=False)
+    assert rec.info["events"] and rec.info["events"][-1][1] == "press:button"  # the press itself registered
+    return rec.info, env
+
+
 def test_put_back_block_counts_its_stages_only_in_the_instructions_order():
     """A rollout once put the block back before its press registered and was credited (issue 28): centre, back on
     its start mat, then the press. The press counts only with the block at the centre, so that is one stage."""
     from pipeline.tasks import expert as ex
     from pipeline.tasks.put_back_block import CENTRE, HALF, MATS
 
-    env = make_task("put_back_block")
-
-    def out_of_order():
-        c = ex.Cursor(env)
-        start = env.body_pos("block")
-        yield from ex.pick(c, start[:2], HALF, env.variant["yaw"])
+    def moves(env, c):
+        yield from ex.pick(c, env.body_pos("block")[:2], HALF, env.variant["yaw"])
         yield from ex.place(c, CENTRE, HALF, surface=0.004)
         yield from ex.pick(c, env.body_pos("block")[:2], HALF, 0.0)
         yield from ex.place(c, MATS[env.variant["start_mat"]], HALF, surface=0.004)
-        top, _ = env.button_zone("button")
-        yield from ex.press(c, top)
-        yield from ex.gripper(c, ex.GRIPPER_OPEN)
-        yield from ex.home(c, env)
 
-    env.expert = out_of_order
-    rec = run_episode(env, 3, ExpertDriver(), render=False)
-    assert rec.info["events"] and rec.info["events"][-1][1] == "press:button"  # the press itself registered
+    info, env = _out_of_order("put_back_block", moves)
     assert env.mat_under_block() == env.variant["start_mat"]
-    assert rec.info["stages_done"] == 1 and not rec.info["success"]
+    assert info["stages_done"] == 1 and not info["success"]
     env.close()
 
 
@@ -240,22 +251,12 @@ def test_rearrange_blocks_counts_the_press_only_before_the_block_goes_to_the_mid
     from pipeline.tasks import expert as ex
     from pipeline.tasks.rearrange_blocks import HALF, MATS, MIDDLE
 
-    env = make_task("rearrange_blocks")
+    def moves(env, c):
+        for block, target in (("moved", MATS[env.empty_mat]), ("first", MIDDLE)):
+            yield from ex.pick(c, env.body_pos(block)[:2], HALF, ex.block_yaw(env.body_quat_xyzw(block)))
+            yield from ex.place(c, target, HALF, surface=0.004)
 
-    def out_of_order():
-        c = ex.Cursor(env)
-        yield from ex.pick(c, env.body_pos("moved")[:2], HALF, ex.block_yaw(env.body_quat_xyzw("moved")))
-        yield from ex.place(c, MATS[env.empty_mat], HALF, surface=0.004)
-        yield from ex.pick(c, env.body_pos("first")[:2], HALF, ex.block_yaw(env.body_quat_xyzw("first")))
-        yield from ex.place(c, MIDDLE, HALF, surface=0.004)
-        top, _ = env.button_zone("button")
-        yield from ex.press(c, top)
-        yield from ex.gripper(c, ex.GRIPPER_OPEN)
-        yield from ex.home(c, env)
-
-    env.expert = out_of_order
-    rec = run_episode(env, 3, ExpertDriver(), render=False)
-    assert rec.info["events"] and rec.info["events"][-1][1] == "press:button"
+    info, env = _out_of_order("rearrange_blocks", moves)
     assert env.block_on("first", "middle") and env.block_on("moved", f"mat{env.empty_mat}")
-    assert rec.info["stages_done"] == 1 and not rec.info["success"]
+    assert info["stages_done"] == 1 and not info["success"]
     env.close()

@@ -387,12 +387,16 @@ class MemoryTaskEnv(ManipulationEnv):
         """Move a joint-less body (e.g. raise a screen, hide a cue) by editing its model position."""
         self.sim.model.body_pos[self.body_id[name]] = xyz
 
-    def block_on(self, block, fixture, tol=None) -> bool:
-        """Whether `block` rests on `fixture` (xy inside it, low, and not held)."""
-        p, f = self.body_pos(block), self.fixtures[fixture]
+    def block_over(self, block, fixture, tol=None) -> bool:
+        """Whether `block` is over `fixture` (xy inside it, at any height, held or not)."""
+        f = self.fixtures[fixture]
         tol = f.half[0] if tol is None else tol
-        low = p[2] < TABLE_TOP_Z + 2 * f.half[2] + self.blocks[block].half * 1.6
-        return bool(np.all(np.abs(p[:2] - np.array(f.pos)) < tol) and low and not self.block_grasped(block))
+        return bool(np.all(np.abs(self.body_pos(block)[:2] - np.array(f.pos)) < tol))
+
+    def block_on(self, block, fixture, tol=None) -> bool:
+        """Whether `block` rests on `fixture` (over it, low, and not held)."""
+        low = self.body_pos(block)[2] < TABLE_TOP_Z + 2 * self.fixtures[fixture].half[2] + self.blocks[block].half * 1.6
+        return self.block_over(block, fixture, tol) and bool(low) and not self.block_grasped(block)
 
     def block_grasped(self, block) -> bool:
         d = np.linalg.norm(self.eef_pos() - self.body_pos(block))
@@ -416,6 +420,10 @@ class MemoryTaskEnv(ManipulationEnv):
             elif not armed and (p[2] > centre[2] + RELEASE_HEIGHT or not inside_xy):
                 self._press_armed[name] = True
                 self.set_rgba(name, self.fixtures[name].rgba)
+
+    def pressed_now(self, name) -> bool:
+        """Whether button `name` registered a press at this step (`update_stage` runs right after detection)."""
+        return self.step_count in self.presses(name)
 
     def presses(self, name=None) -> list[int]:
         return [t for t, e in self.events if e.startswith("press:") and (name is None or e == f"press:{name}")]

@@ -45,14 +45,10 @@ class PutBackBlock(MemoryTaskEnv):
                 return i
         return None
 
-    def block_over_centre(self) -> bool:
-        p, f = self.body_pos("block"), self.fixtures["centre"]
-        return bool(np.all(np.abs(p[:2] - np.array(f.pos)) < f.half[0]))
-
     def update_stage(self):
         if self.stage == 0 and self.block_on("block", "centre"):
             self.advance_stage()
-        elif self.stage == 1 and self.step_count in self.presses("button") and self.block_over_centre():
+        elif self.stage == 1 and self.pressed_now("button") and self.block_over("block", "centre"):
             # the order the instruction states: the press counts with the block at the centre (resting or held
             # above it), so the block must leave the centre after the press (a press after putting the block back
             # early, or before moving it, is no use; issue 28)

@@ -74,9 +74,7 @@ class RearrangeBlocks(MemoryTaskEnv):
                 self.over_button = self.step_count
             # the instruction's order (issue 28): the press counts while the block that started on a mat is still
             # over it, so it goes to the middle after the press (a press before the first move is no use either)
-            first, mat = self.body_pos("first"), self.fixtures[f"mat{v['first_mat']}"]
-            still_there = bool(np.all(np.abs(first[:2] - np.array(mat.pos)) < mat.half[0]))
-            if self.step_count in self.presses("button") and still_there:
+            if self.pressed_now("button") and self.block_over("first", f"mat{v['first_mat']}"):
                 self.advance_stage()
         elif (self.stage == 2 and self.block_on("first", "middle") and self.block_on("moved", f"mat{self.empty_mat}")
               and not self.gripper_closed()):
