@@ -35,7 +35,7 @@ import numpy as np
 from pipeline.bag import (MEMORY_BANK_KINDS, MEMORY_TOKENS_TOPIC, STAGE_TOPIC, BagReader, decode_array, find_bags,
                           memory_bank_topic, parse_memory_bank_topic)
 from pipeline.errors import DimwamError
-from pipeline.evaluate import ROLLOUTS
+from pipeline.evaluate import ROLLOUTS, handover_dir
 
 FIGURES = "figures"
 RESULTS = "results.json"  # pipeline/results.py
@@ -293,7 +293,7 @@ def analyze(run: Path, bags: list[Path] | None = None) -> tuple[list[Path], list
                              "skipped its memory figures")
                 no_memory.add(model)
             continue
-        at = f"_handover-{meta['handover'].replace(':', '')}" if meta.get("handover") else ""
+        at = f"_{handover_dir(meta['handover'])}" if meta.get("handover") else ""
         stem = f"{model}{at}_{meta.get('task', 'task')}_{meta.get('seed', b.name)}"
         written.append(plot_retained_events(trace, out / f"events_{stem}.png"))
         n_valid = int(trace.valid[-1].sum())

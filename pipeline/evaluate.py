@@ -133,18 +133,19 @@ def replay_one(job: ReplayJob, cache: dict):
         cache["envs"] = {job.task: make_task(job.task, EnvConfig.from_dict(run.env_config))}
     env = cache["envs"][job.task]
     torch_threads()
-    driver = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
+    policy = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
                           job.skip_video, seed=job.seed, noise_scale=job.noise_scale, action_history=job.action_history,
                           binary_gripper=job.binary_gripper)
+    driver = policy
     if job.handover is not None:
         from pipeline.handover import Handover, HandoverDriver
 
-        driver = HandoverDriver(driver, Handover.parse(job.handover))
+        driver = HandoverDriver(policy, Handover.parse(job.handover))
     rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
                       bag_meta={"model": job.model_name, "checkpoint": job.ckpt, "handover": job.handover})
     info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
-                compute_s_per_decision=sum(driver.compute_s) / max(1, len(driver.compute_s)),
-                decisions=driver.decisions, actions_per_decision=driver.per_decision, **job.sampling())
+                compute_s_per_decision=sum(policy.compute_s) / max(1, len(policy.compute_s)),
+                decisions=policy.decisions, actions_per_decision=policy.per_decision, **job.sampling())
     if job.handover is not None:
         info.update(handover=job.handover, handover_step=driver.handover_step)
     return info

@@ -115,18 +115,12 @@ class HandoverDriver:
             self.env.events.append((t, "handover"))
             self.policy.queue = []  # a chunk predicted while watching is not executed
             action = self.policy.act(t, proprio, frames, bag)
-            stream = self.policy.stream
-            self.memory_at_handover = getattr(stream, "memory", None)
+            self.memory_at_handover = getattr(self.policy.stream, "memory", None)  # the BC reference has none
             return action
         return self.policy.act(t, proprio, frames, bag, execute=self.last)
 
     def finish(self, bag, ts):
         self.policy.finish(bag, ts)
-
-    def __getattr__(self, name):  # compute_s, decisions, per_decision: the policy's
-        if name in ("policy", "handover"):
-            raise AttributeError(name)
-        return getattr(self.policy, name)
 
 
 def handover_label(point: str | None) -> str:
