@@ -2,7 +2,9 @@
 docs/design.md, "Evaluation"; issue 6).
 
 Rollouts run in the crash-isolated workers of collection (pipeline/workers.py), with the env configuration the
-checkpoint was trained on (same cameras, frame stride and controller as collection). Each finished rollout is
+checkpoint was trained on (same cameras, frame stride and controller as collection). A policy from outside
+dimwam (`--policy module:factory`, pipeline/external.py) runs through the same jobs, loop, bags and tables, in
+the env its training data was collected in; only its driver differs. Each finished rollout is
 appended to OUT/rollouts.jsonl at once, so an interrupted evaluation resumes where it stopped; the tables are
 rebuilt from that file at the end.
 """
@@ -11,12 +13,15 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, Sequence
 
 from pipeline.errors import DimwamError
 from pipeline.lock import exclusive
 from pipeline.seeds import is_eval_seed
 from pipeline.workers import run_jobs
+
+if TYPE_CHECKING:
+    from pipeline.external import PolicySpec
 
 ROLLOUTS = "rollouts.jsonl"
 RECORD_KEYS = ("model", "task", "tmc", "seed", "success", "stages_done", "n_stages", "n_steps")  # outcome_rows reads
@@ -58,7 +63,7 @@ def read_rollouts(path: Path, repair: bool = False) -> list[dict]:
 
 @dataclass(frozen=True)
 class ReplayJob:
-    ckpt: str
+    ckpt: str | None  # the checkpoint dir; None for an external policy
     model_name: str
     task: str
     seed: int
@@ -72,9 +77,15 @@ class ReplayJob:
     action_history: bool = True  # the predictions see the executed actions (`evaluate` resolves None per checkpoint)
     binary_gripper: bool = True  # the gripper command executed as its sign, -1 or +1 (--binary-gripper)
     handover: str | None = None  # the expert drives up to this point (pipeline/handover.py); None: the whole task
+    policy: str | None = None  # an external policy's "module:factory" (pipeline/external.py) instead of ckpt
+    policy_path: str | None = None  # the dir its module is imported from (the command's working directory)
+    env_config: dict | None = None  # the env of an external policy (a checkpoint brings its own)
 
     def sampling(self) -> dict:
-        """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree."""
+        """How the policy was sampled, recorded with each rollout: rollouts of one model in one OUT must agree.
+        An external policy samples itself; what must agree is the env it was evaluated in."""
+        if self.policy is not None:
+            return {"env_config": self.env_config}
         return {"steps_video": self.steps_video, "steps_action": self.steps_action, "skip_video": self.skip_video,
                 "noise_scale": self.noise_scale, "action_history": self.action_history,
                 "binary_gripper": self.binary_gripper}
@@ -116,9 +127,41 @@ def check_seeds(cfg: dict, seeds: list[int]) -> None:
 
 
 def replay_one(job: ReplayJob, cache: dict):
-    """Worker handler: one closed-loop rollout of a checkpoint."""
-    from pipeline.artifacts import load_encoder
+    """Worker handler: one closed-loop rollout of a checkpoint or an external policy."""
     from pipeline.episode import run_episode
+
+    env, policy = (external_driver if job.policy is not None else checkpoint_driver)(job, cache)
+    driver = policy
+    if job.handover is not None:
+        from pipeline.handover import Handover, HandoverDriver
+
+        driver = HandoverDriver(policy, Handover.parse(job.handover))
+    source = {"checkpoint": job.ckpt} if job.policy is None else {"checkpoint": None, "policy": job.policy}
+    rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
+                      bag_meta={"model": job.model_name, **source, "handover": job.handover})
+    info = dict(rec.info, model=job.model_name, **source, bag=Path(rec.bag).name if rec.bag else None,
+                compute_s_per_decision=sum(policy.compute_s) / max(1, len(policy.compute_s)),
+                decisions=policy.decisions, actions_per_decision=policy.per_decision, **job.sampling())
+    if job.handover is not None:
+        info.update(handover=job.handover, handover_step=driver.handover_step)
+    return info
+
+
+def external_driver(job: ReplayJob, cache: dict):
+    """(env, driver) for an external policy: the env from the job, the factory imported in this process."""
+    from pipeline.external import ExternalDriver, PolicySpec
+    from pipeline.tasks import make_task
+    from pipeline.tasks.base import EnvConfig
+
+    key = (job.task, json.dumps(job.env_config, sort_keys=True))
+    if cache.get("env_key") != key:
+        cache.update(env_key=key, env=make_task(job.task, EnvConfig.from_dict(job.env_config)))
+    return cache["env"], ExternalDriver(PolicySpec(job.policy, job.policy_path), job.max_steps, job.handover)
+
+
+def checkpoint_driver(job: ReplayJob, cache: dict):
+    """(env, driver) for a checkpoint: the model, its encoder and the env it was trained with, cached."""
+    from pipeline.artifacts import load_encoder
     from pipeline.policy import PolicyDriver
     from pipeline.tasks import make_task
     from pipeline.tasks.base import EnvConfig
@@ -133,22 +176,9 @@ def replay_one(job: ReplayJob, cache: dict):
         cache["envs"] = {job.task: make_task(job.task, EnvConfig.from_dict(run.env_config))}
     env = cache["envs"][job.task]
     torch_threads()
-    policy = PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
-                          job.skip_video, seed=job.seed, noise_scale=job.noise_scale, action_history=job.action_history,
-                          binary_gripper=job.binary_gripper)
-    driver = policy
-    if job.handover is not None:
-        from pipeline.handover import Handover, HandoverDriver
-
-        driver = HandoverDriver(policy, Handover.parse(job.handover))
-    rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
-                      bag_meta={"model": job.model_name, "checkpoint": job.ckpt, "handover": job.handover})
-    info = dict(rec.info, model=job.model_name, checkpoint=job.ckpt, bag=Path(rec.bag).name if rec.bag else None,
-                compute_s_per_decision=sum(policy.compute_s) / max(1, len(policy.compute_s)),
-                decisions=policy.decisions, actions_per_decision=policy.per_decision, **job.sampling())
-    if job.handover is not None:
-        info.update(handover=job.handover, handover_step=driver.handover_step)
-    return info
+    return env, PolicyDriver(cache["model"], cache["encoder"], env.instruction, job.steps_video, job.steps_action,
+                             job.skip_video, seed=job.seed, noise_scale=job.noise_scale,
+                             action_history=job.action_history, binary_gripper=job.binary_gripper)
 
 
 def rollout_key(rec: dict) -> tuple:
@@ -168,8 +198,12 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
              on_rollout: Callable[[dict], None] | None = None, max_steps: int | None = None,
              encoder: Path | None = None, noise_scale: float = 1.0, action_history: bool | None = None,
              binary_gripper: bool = True, handover: str | None = None,
-             on_plan: Callable[[int], None] | None = None) -> list[dict]:
+             on_plan: Callable[[int], None] | None = None, policies: Sequence[tuple["PolicySpec", str]] = (),
+             policy_env: dict | None = None) -> list[dict]:
     """Every (checkpoint, task, seed) not already in OUT/rollouts.jsonl; returns all outcomes.
+    `policies`: external policies (pipeline/external.py) and their model names, evaluated beside the
+    checkpoints in the env `policy_env` (`pipeline.external.env_config_for`); the sampling options are the
+    checkpoints' only.
     `on_plan(n)` runs once with the number of rollouts still to run, `on_rollout(info)` after each.
     `max_steps` caps each rollout (default: the task's horizon); `encoder` overrides the checkpoints' own;
     `action_history` False hides the executed actions from the predictions (`WorldActionModel.stream`);
@@ -182,13 +216,19 @@ def evaluate(ckpts: list[Path], names: list[str], tasks: list[str], seeds: list[
         log = out / ROLLOUTS
         done = read_rollouts(log, repair=True) if log.exists() else []
         have = {rollout_key(o) for o in done}
-        jobs = []
+        models = []  # (name, the job of every task and seed but those two)
         for ckpt, name in zip(ckpts, names):
             sv, ah = model_defaults(ckpt, skip_video, action_history)
+            models.append((name, ReplayJob(str(ckpt.resolve()), name, "", 0, None, steps_video, steps_action, sv,
+                                           max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale,
+                                           ah, binary_gripper, handover)))
+        for spec, name in policies:
+            models.append((name, ReplayJob(None, name, "", 0, None, None, None, False, max_steps, handover=handover,
+                                           policy=spec.spec, policy_path=spec.path, env_config=policy_env)))
+        jobs = []
+        for name, model in models:
             for task in tasks:
-                job = ReplayJob(str(ckpt.resolve()), name, task, 0, None, steps_video, steps_action, sv,
-                                max_steps, str(Path(encoder).resolve()) if encoder else None, noise_scale, ah,
-                                binary_gripper, handover)
+                job = replace(model, task=task)
                 check_same_run(done, job, out)
                 for seed in seeds:
                     if (name, task, seed, handover) in have:
@@ -226,8 +266,8 @@ def source_label(src: Path) -> str:
 
 
 def _same_rollout(a: dict, b: dict) -> bool:
-    """Two records of one (model, task, seed) are the same rollout: same checkpoint and outcome."""
-    return all(a.get(k) == b.get(k) for k in ("checkpoint", "success", "stages_done"))
+    """Two records of one (model, task, seed) are the same rollout: same checkpoint (or policy) and outcome."""
+    return all(a.get(k) == b.get(k) for k in ("checkpoint", "policy", "success", "stages_done"))
 
 
 def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: list[str] | None = None,
@@ -310,13 +350,15 @@ def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:
     for o in done:
         if o["model"] != job.model_name or o["task"] != job.task or o.get("handover") != job.handover:
             continue
-        if o.get("checkpoint") != job.ckpt:
+        if (o.get("checkpoint"), o.get("policy")) != (job.ckpt, job.policy):
+            was = f"policy {o['policy']}" if o.get("policy") else f"checkpoint {o.get('checkpoint')}"
             raise DimwamError(f"{out} already holds {job.task} rollouts of model {job.model_name!r} from another "
-                              f"checkpoint ({o.get('checkpoint')}); use another --out or rename the checkpoint dir")
+                              f"source ({was}); use another --out, rename the checkpoint dir or give --name")
         for key, value in job.sampling().items():
-            if o.get(key, defaults[key]) != value:
+            if o.get(key, defaults.get(key)) != value:
                 raise DimwamError(f"{out} already holds {job.task} rollouts of {job.model_name!r} with {key} = "
-                                  f"{o.get(key, defaults[key])}, not {value}; use another --out for another setting")
+                                  f"{o.get(key, defaults.get(key))}, not {value}; use another --out for another "
+                                  "setting")
 
 
 def outcome_rows(outcomes: list[dict]) -> list[dict]:
