@@ -22,7 +22,7 @@ app = typer.Typer(
 )
 
 # The documented commands, in pipeline order; tests/test_cli.py checks the app exposes exactly these.
-COMMANDS = ("collect", "encode", "train", "replay", "info", "audit", "analyze", "results")
+COMMANDS = ("collect", "encode", "train", "replay", "info", "audit", "analyze", "results", "export")
 
 
 def _register() -> None:
