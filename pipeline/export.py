@@ -20,7 +20,9 @@ selects the rows whose frame is fresh. Nothing is interpolated or dropped.
 
 Video: LeRobot's defaults, AV1 (libsvtav1) in yuv420p, crf 30, a key frame every 2 frames: lossy, so decoded
 frames are close to the store's, not equal (docs/lerobot.md has the measured error). `lossless=True` writes
-H.264 in RGB with qp 0 (libx264rgb), which decodes to the stored pixels exactly, at ~80x the size.
+H.264 in RGB with qp 0 (libx264rgb), which decodes to the stored pixels exactly; with x264's long key-frame
+interval the held frames cost almost nothing, so it is no larger here (docs/lerobot.md), but a random frame
+decodes from up to 250 frames back, slower for a training loader than AV1's key frame every 2.
 
 Atomic: everything is written under OUT's sibling `.OUT.partial` and renamed to OUT at the end, so a killed
 export leaves no directory at OUT that looks like a dataset; the next export removes the leftover.

@@ -15,7 +15,7 @@ def export(
     include_failed: bool = typer.Option(False, "--include-failed", help="Also export episodes the scripted expert "
                                         "failed (default: only successful ones, as `dimwam train` uses)."),
     lossless: bool = typer.Option(False, "--lossless", help="H.264 RGB at qp 0 (decodes to the stored pixels "
-                                  "exactly, ~80x larger) instead of LeRobot's default AV1 at crf 30."),
+                                  "exactly; slower random access) instead of LeRobot's default AV1 at crf 30."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier export at OUT (it is removed "
                                    "only once the new one is complete)."),
 ):
