@@ -353,7 +353,8 @@ def check_same_run(done: list[dict], job: ReplayJob, out: Path) -> None:
         if (o.get("checkpoint"), o.get("policy")) != (job.ckpt, job.policy):
             was = f"policy {o['policy']}" if o.get("policy") else f"checkpoint {o.get('checkpoint')}"
             raise DimwamError(f"{out} already holds {job.task} rollouts of model {job.model_name!r} from another "
-                              f"source ({was}); use another --out, rename the checkpoint dir or give --name")
+                              f"checkpoint or policy ({was}); use another --out, rename the checkpoint dir or give "
+                              "--name")
         for key, value in job.sampling().items():
             if o.get(key, defaults.get(key)) != value:
                 raise DimwamError(f"{out} already holds {job.task} rollouts of {job.model_name!r} with {key} = "

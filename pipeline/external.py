@@ -273,7 +273,8 @@ class ExternalDriver:
             try:
                 bag.write_array(f"{POLICY_PREFIX}/{name}", ts, value)
             except (TypeError, ValueError) as err:
-                raise DimwamError(f"--policy {self.spec.spec}: act's log {name!r} is not a numeric array ({err})") from None
+                raise DimwamError(f"--policy {self.spec.spec}: act's log {name!r} is not a numeric array "
+                                  f"({err})") from None
 
     def finish(self, bag, ts):
         pass

@@ -8,7 +8,8 @@ docs/external_policy.md, pipeline/external.py).
   where only the spec travels;
 - a probe policy records what it was given: task_info's keys, obs keys, shapes and dtypes, the step of each
   call for k = 3 with frame stride 2, and `frame_step` (the staleness of the images), in the env of a
-  `--dataset`; its logged arrays land in the bag as /policy/<name>;
+  `--dataset`; its logged arrays land in the bag as /policy/<name>; a rerun resumes, and another policy or env
+  under its name in that OUT is refused;
 - bad inputs are one `error:` line and a non-zero exit: unknown module, missing factory, a factory that
   raises, act returning the wrong shape, k = 0, NaN, or a non-array, checkpoint options without a checkpoint,
   --dataset with --preset, --name count;
@@ -169,7 +170,7 @@ PROBE = """
 """
 
 
-def test_probe_sees_the_documented_obs_in_the_dataset_env(capsys, tmp_path, monkeypatch):
+def test_probe_sees_the_documented_obs_in_the_dataset_env(capsys, tmp_path, monkeypatch, user_error):
     from pipeline.collect import store_attrs
     from pipeline.store import EpisodeStore
     from pipeline.tasks.base import EnvConfig
@@ -204,6 +205,14 @@ def test_probe_sees_the_documented_obs_in_the_dataset_env(capsys, tmp_path, monk
     assert "/policy/mem/slots" in r.topics and "/camera/head/image/compressed" not in r.topics
     (rec,) = _rollouts(out)
     assert rec["n_steps"] == 12 and rec["decisions"] == 4 and rec["env_config"] == env
+    # the same command again resumes (nothing to run); another policy or env under the same name is refused
+    args = ("replay", "--task", TASK, "-n", 1, "--out", out, "--workers", 0, "--max-steps", 12)
+    assert dimwam(capsys, *args, "--policy", f"{mod}:make", "--dataset", tmp_path / "data").returncode == 0
+    assert len(_rollouts(out)) == 1 and len(probe.INFO) == 1
+    (tmp_path / "probe_other.py").write_text(textwrap.dedent(PROBE))
+    user_error(dimwam(capsys, *args, "--policy", "probe_other:make", "--name", mod, "--dataset", tmp_path / "data"),
+               "another checkpoint or policy", f"policy {mod}:make")
+    user_error(dimwam(capsys, *args, "--policy", f"{mod}:make", "--preset", "debug"), "env_config")
 
 
 # --- bad inputs: one line, non-zero exit -----------------------------------------------------------------
