@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.errors import DimwamError
 from pipeline.export import export_lerobot, video_key
 from pipeline.store import EpisodeStore
 
@@ -141,13 +142,15 @@ def test_export_refuses_what_it_cannot_write_and_keeps_what_exists(collected, tm
     (other / "keep.txt").write_text("mine")
     user_error(cli("export", collected, "--out", other), "not a LeRobot dataset")
     assert (other / "keep.txt").read_text() == "mine"
-    user_error(cli("export", tmp_path / "nowhere", "--out", tmp_path / "x"), "does not exist")
     user_error(cli("export", collected, "--out", tmp_path / "x", "--format", "rlds"), "unknown --format")
+    with pytest.raises(DimwamError, match="does not exist"):
+        export_lerobot(tmp_path / "nowhere", tmp_path / "x")
 
     out = tmp_path / "lr"
     export_lerobot(collected, out)
     before = (out / "meta/info.json").read_text()
-    user_error(cli("export", collected, "--out", out), "--overwrite")
+    with pytest.raises(DimwamError, match="--overwrite"):
+        export_lerobot(collected, out)
     assert (out / "meta/info.json").read_text() == before
     proc = cli("export", collected, "--out", out, "--overwrite", "--include-failed")
     assert proc.returncode == 0, proc.stderr[-2000:]
