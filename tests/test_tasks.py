@@ -206,9 +206,9 @@ def test_expert_100_seeds(name):
     assert min(gaps) > window_steps(name), f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"
 
 
-def _out_of_order(name, moves):
-    """One camera-less episode of task `name` whose expert makes `moves(env, cursor)` and only then presses the
-    button and goes home: (the episode's info, the env after it). The caller closes the env."""
+def _scripted(name, moves):
+    """One camera-less episode of task `name` whose expert makes `moves(env, cursor)` and only then goes home:
+    (the episode's info, the env after it). The caller closes the env."""
     from pipeline.tasks import expert as ex
 
     env = make_task(name)
@@ -216,15 +216,24 @@ def _out_of_order(name, moves):
     def expert():
         c = ex.Cursor(env)
         yield from moves(env, c)
-        top, _ = env.button_zone("button")
-        yield from ex.press(c, top)
         yield from ex.gripper(c, ex.GRIPPER_OPEN)
         yield from ex.home(c, env)
 
     env.expert = expert
-    rec = run_episode(env, 3, ExpertDriver(), render=False)
-    assert rec.info["events"] and rec.info["events"][-1][1] == "press:button"  # the press itself registered
-    return rec.info, env
+    return run_episode(env, 3, ExpertDriver(), render=False).info, env
+
+
+def _out_of_order(name, moves):
+    """`_scripted` with the button pressed after `moves`; the press itself must register."""
+    from pipeline.tasks import expert as ex
+
+    def then_press(env, c):
+        yield from moves(env, c)
+        yield from ex.press(c, env.button_zone("button")[0])
+
+    info, env = _scripted(name, then_press)
+    assert info["events"] and info["events"][-1][1] == "press:button"  # the press itself registered
+    return info, env
 
 
 def test_put_back_block_counts_its_stages_only_in_the_instructions_order():
@@ -259,4 +268,58 @@ def test_rearrange_blocks_counts_the_press_only_before_the_block_goes_to_the_mid
     info, env = _out_of_order("rearrange_blocks", moves)
     assert env.block_on("first", "middle") and env.block_on("moved", f"mat{env.empty_mat}")
     assert info["stages_done"] == 1 and not info["success"]
+    env.close()
+
+
+def test_swap_blocks_counts_the_press_only_after_the_swap():
+    """Audit of issue 28's hole: the press after the first move, then the rest of the swap, no press after it. The
+    instruction says swap, then press; stage 4 needs a press after the swap, so this is three stages and a failure."""
+    from pipeline.tasks import expert as ex
+
+    def moves(env, c):
+        v = env.variant
+        for k, (block, pad) in enumerate((("red", v["free_pad"]), ("blue", v["red_pad"]), ("red", v["blue_pad"]))):
+            yield from env._move(c, k, block, pad)
+            if k == 0:
+                yield from ex.press(c, env.button_zone("button")[0])
+                yield from ex.gripper(c, ex.GRIPPER_OPEN)  # a press closes the gripper
+
+    info, env = _scripted("swap_blocks", moves)
+    v = env.variant
+    assert env.layout() == (v["blue_pad"], v["red_pad"])  # swapped
+    assert [e for _, e in info["events"]].count("press:button") == 1
+    assert info["stages_done"] == 3 and not info["success"]
+    env.close()
+
+
+def test_press_button_counts_red_presses_only_before_the_green_one():
+    """Audit of issue 28's hole: green (confirm) first, then red as many times as the lamps showed. Only red presses
+    before the confirm count, so nothing is done."""
+    from pipeline.tasks import expert as ex
+
+    def moves(env, c):
+        yield from ex.press(c, env.button_zone("button_green")[0])
+        for _ in range(env.variant["count"]):
+            yield from ex.press(c, env.button_zone("button_red")[0])
+
+    info, env = _scripted("press_button", moves)
+    assert len(env.presses("button_red")) == env.variant["count"] and env.presses("button_green")
+    assert info["stages_done"] == 0 and not info["success"]
+    env.close()
+
+
+def test_observe_and_pick_up_fails_a_pick_made_while_the_target_is_shown():
+    """Audit of issue 28's hole: the right block, picked and lifted before the cue is gone (watch, *then* pick up).
+    It is flagged as moved early, and the stage of watching is never done."""
+    from pipeline.tasks import expert as ex
+    from pipeline.tasks.observe_and_pick_up import HALF, TABLE_TOP_Z
+
+    def moves(env, c):
+        name = f"cand{env.variant['target_slot']}"
+        yield from ex.pick(c, env.body_pos(name)[:2], HALF, ex.block_yaw(env.body_quat_xyzw(name)))
+        yield from ex.move(c, [c.pos[0], c.pos[1], TABLE_TOP_Z + 0.2], speed=ex.SLOW)
+
+    info, env = _scripted("observe_and_pick_up", moves)
+    assert env.first_lifted == env.variant["target_slot"]  # the right block
+    assert info["outcome_details"]["moved_early"] and info["stages_done"] == 0 and not info["success"]
     env.close()
