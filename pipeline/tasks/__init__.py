@@ -15,11 +15,14 @@ def _registry():
     from pipeline.tasks.put_back_block import PutBackBlock
     from pipeline.tasks.rearrange_blocks import RearrangeBlocks
     from pipeline.tasks.swap_blocks import SwapBlocks
+    from pipeline.tasks.swap_T import SwapT
 
-    return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton)}
+    return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton,
+                                      SwapT)}
 
 
-TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button")
+TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button",
+              "swap_T")
 
 
 def resolve_tasks(names) -> list[str]:

@@ -56,7 +56,7 @@ _rs = _import_robosuite()
 from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv  # noqa: E402
 from robosuite.models.arenas import TableArena  # noqa: E402
-from robosuite.models.objects import BoxObject  # noqa: E402
+from robosuite.models.objects import BoxObject, CompositeObject  # noqa: E402
 from robosuite.models.tasks import ManipulationTask  # noqa: E402
 from robosuite.utils.mjcf_utils import array_to_string, find_elements  # noqa: E402
 
@@ -132,11 +132,12 @@ class Fixture:
 
 @dataclass
 class Block:
-    """A free-jointed cube the robot manipulates."""
+    """A free-jointed cube the robot manipulates, or a rigid union of boxes (e.g. swap_T's T-blocks)."""
 
     name: str
-    half: float
+    half: float  # the cube's half-size; with `parts`, the half height (the body origin is then at mid height)
     rgba: tuple[float, float, float, float]
+    parts: tuple = ()  # ((centre xyz, half-size xyz), ...) of boxes in the body frame, welded into one body
 
 
 @dataclass
@@ -255,8 +256,8 @@ class MemoryTaskEnv(ManipulationEnv):
         self.fixtures[name] = Fixture(name, tuple(pos), tuple(half), tuple(rgba), collide, z)
         return self.fixtures[name]
 
-    def add_block(self, name, half, rgba) -> Block:
-        self.blocks[name] = Block(name, half, tuple(rgba))
+    def add_block(self, name, half, rgba, parts=()) -> Block:
+        self.blocks[name] = Block(name, half, tuple(rgba), tuple(parts))
         return self.blocks[name]
 
     def _load_model(self):
@@ -280,7 +281,14 @@ class MemoryTaskEnv(ManipulationEnv):
             self._objects[f.name] = obj
             objects.append(obj)
         for b in self.blocks.values():
-            obj = BoxObject(name=b.name, size=[b.half] * 3, rgba=list(b.rgba), density=400, friction=[1.5, 0.005, 1e-4])
+            if b.parts:
+                extent = np.max([np.abs(c) + h for c, h in b.parts], axis=0)  # bounding half-size about the origin
+                obj = CompositeObject(name=b.name, total_size=extent.tolist(), geom_types=["box"] * len(b.parts),
+                                      geom_locations=[list(c) for c, _ in b.parts],
+                                      geom_sizes=[list(h) for _, h in b.parts], locations_relative_to_center=True,
+                                      rgba=list(b.rgba), density=400, geom_frictions=[[1.5, 0.005, 1e-4]] * len(b.parts))
+            else:
+                obj = BoxObject(name=b.name, size=[b.half] * 3, rgba=list(b.rgba), density=400, friction=[1.5, 0.005, 1e-4])
             self._objects[b.name] = obj
             objects.append(obj)
         self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot.robot_model], mujoco_objects=objects)
