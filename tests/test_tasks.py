@@ -323,3 +323,48 @@ def test_observe_and_pick_up_fails_a_pick_made_while_the_target_is_shown():
     assert env.first_lifted == env.variant["target_slot"]  # the right block
     assert info["outcome_details"]["moved_early"] and info["stages_done"] == 0 and not info["success"]
     env.close()
+
+
+def _carry(env, c, block, xy, yaw, surface=0.0):
+    """swap_T: pick `block` where it lies and put it down at (xy, yaw)."""
+    from pipeline.tasks import expert as ex
+    from pipeline.tasks.swap_T import HALF
+
+    yield from env._pick(c, block)
+    yield from ex.place(c, xy, HALF, surface=surface, yaw=yaw)
+
+
+def test_swap_T_counts_its_stages_only_in_the_instructions_order():
+    """Issue 28's hole, in swap_T: blue onto the free mat first, then red to blue's start pose, then blue to red's.
+    The end state is the swap RMBench's check credits, but the instruction says red first: nothing is done."""
+    def moves(env, c):
+        v = env.variant
+        yield from _carry(env, c, "blue", v["park_xy"], v["park_yaw"], surface=0.004)
+        yield from _carry(env, c, "red", v["start_xy"]["blue"], v["start_yaw"]["blue"])
+        yield from _carry(env, c, "blue", v["start_xy"]["red"], v["start_yaw"]["red"])
+
+    info, env = _scripted("swap_T", moves)
+    assert env.at_start_pose_of("blue", "red") and env.at_start_pose_of("red", "blue")  # swapped all the same
+    assert info["stages_done"] == 0 and not info["success"]
+    env.close()
+
+
+def test_swap_T_fails_blue_put_down_at_the_wrong_heading():
+    """The memory-dependent choice gone wrong: red parked, blue put down in red's place at the next of the four
+    headings, red to blue's start pose. One stage done, a failure, and the choice reads the heading blue got."""
+    from pipeline.tasks.swap_T import HEADINGS
+
+    wrong = {}
+
+    def moves(env, c):
+        v = env.variant
+        wrong["heading"] = (v["red_heading"] + 1) % len(HEADINGS)
+        yield from _carry(env, c, "red", v["park_xy"], v["park_yaw"], surface=0.004)
+        yield from _carry(env, c, "blue", v["start_xy"]["red"], HEADINGS[wrong["heading"]])
+        yield from _carry(env, c, "red", v["start_xy"]["blue"], v["start_yaw"]["blue"])
+
+    info, env = _scripted("swap_T", moves)
+    assert env.at_start_pose_of("red", "blue")  # the last move itself was right
+    assert info["choice"] == wrong["heading"] != info["value"]
+    assert info["stages_done"] == 1 and not info["success"]
+    env.close()
