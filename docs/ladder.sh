@@ -52,6 +52,7 @@ RUNG[wam-act-x0-1500]="${RUNG[wam-act-x0]/train.steps=3000/train.steps=1500}"
 # wam-act-x0 with an action horizon of 4 segments, 2 executed per decision: 16-action chunks, 8 executed, as the BC
 # reference (model.backbone.action_horizon, model.flow.execute_segments; dimwam/wam.py)
 RUNG[wam-act-x0-h4]="${RUNG[wam-act-x0]} --set model.backbone.action_horizon=4 --set model.flow.execute_segments=2"
+RUNG[wam-act-x0-h4-1500]="${RUNG[wam-act-x0-h4]/train.steps=3000/train.steps=1500}"
 ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-act-x0 wam-vid-x0 wam-ctx wam-mem-x0)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
