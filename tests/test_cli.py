@@ -168,11 +168,14 @@ def test_resume_with_balance_of_an_unbalanced_collection_is_refused(cli, user_er
 
 def test_resume_of_a_finished_collection_changes_nothing_and_its_bar_starts_full(cli, collected_copy):
     """--resume with every episode already committed: nothing is simulated, and the progress bar opens at
-    5/5 (not at 0/5 as if nothing were done: its rate and time left count only this run's work)."""
+    N/N for N tasks (not at 0/N as if nothing were done: its rate and time left count only this run's work)."""
+    from pipeline.tasks import TASK_NAMES
+
+    n = len(TASK_NAMES)
     before = _snapshot(collected_copy)
     p = _collect(cli, collected_copy, "--resume", task="all")
     assert p.returncode == 0, p.stderr[-2000:]
-    assert "5/5" in p.stderr and "0/5" not in p.stderr, p.stderr
+    assert f"{n}/{n}" in p.stderr and f"0/{n}" not in p.stderr, p.stderr
     _assert_untouched(collected_copy, before)
 
 
