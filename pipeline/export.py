@@ -53,6 +53,7 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's DEFAULT_QUANTILES, keys 
 LOSSY = ("libsvtav1", {"g": "2", "crf": "30"}, "yuv420p")  # LeRobot's encode_video_frames defaults
 LOSSLESS = ("libx264rgb", {"qp": "0"}, "rgb24")
 FINGERS = ("gripper_finger_left", "gripper_finger_right")
+STEP_KEYS = ("action", "joint_pos", "gripper_qpos", "stage")  # the step arrays a row is made of
 
 
 def video_key(camera: str) -> str:
@@ -188,6 +189,14 @@ def _write_tasks(path: Path, tasks: list[str]) -> None:
     pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), path)
 
 
+def _episode_arrays(store: EpisodeStore, i: int, cameras: list[str]) -> dict[str, np.ndarray]:
+    """Episode `i`'s arrays the export writes, and no others (`EpisodeStore.episode` would also read its latents)."""
+    ss, fs = store.step_slice(i), store.frame_slice(i)
+    out = {k: store.read(k, ss.start, ss.stop) for k in STEP_KEYS if k in store.step_keys}
+    out.update({k: store.read(k, fs.start, fs.stop) for k in ("frame_step", *(f"image_{c}" for c in cameras))})
+    return out
+
+
 def _refuse_out(out: Path, overwrite: bool) -> None:
     if not out.exists():
         return
@@ -248,7 +257,7 @@ def export_lerobot(src: str | Path, out: str | Path, include_failed: bool = Fals
     seeds, infos, total = store.seeds(), store.infos(), 0
     try:
         for e, i in enumerate(episodes):
-            ep, info = store.episode(i), infos[i]
+            ep, info = _episode_arrays(store, i, cameras), infos[i]
             n = len(ep["action"])
             task = info.get("instruction") or info.get("task") or "unknown"
             t_idx = tasks.setdefault(task, len(tasks))
