@@ -61,6 +61,10 @@ RUNGS = {
     "wam-act-x0-h4": ("wam-act-x0", "4-action chunks, all executed -> an action horizon of 4 segments, 2 executed "
                                     "(16-action chunks, 8 executed, as the BC reference; a decision every 0.4 s)"),
     "wam-act-x0-h4-1500": ("wam-act-x0-h4", "half the steps (1,500; the same cosine schedule over them)"),
+    "wam-act-x0-h4-b4": ("wam-act-x0-h4", "half the batch (4 windows per step instead of 8: half the step cost and "
+                                          "half the samples, the same 3,000 steps)"),
+    "wam-mem-x0-h4-b4": ("wam-act-x0-h4-b4", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "
+                                            "preset's), on the balanced data"),
     "wam-mem-x0": ("wam-act-x0", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default preset's)"),
     "wam-mem-x0-1500": ("wam-act-x0-1500", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "
                                            "preset's), at 1,500 steps"),

@@ -53,6 +53,10 @@ RUNG[wam-act-x0-1500]="${RUNG[wam-act-x0]/train.steps=3000/train.steps=1500}"
 # reference (model.backbone.action_horizon, model.flow.execute_segments; dimwam/wam.py)
 RUNG[wam-act-x0-h4]="${RUNG[wam-act-x0]} --set model.backbone.action_horizon=4 --set model.flow.execute_segments=2"
 RUNG[wam-act-x0-h4-1500]="${RUNG[wam-act-x0-h4]/train.steps=3000/train.steps=1500}"
+# the step cost (issue 22: one training <= 60 min on 2 cores): wam-act-x0-h4 at half the batch (4 windows per step,
+# half the samples); and DiM-WAM's memory on it (the memory rung of the h4 recipe)
+RUNG[wam-act-x0-h4-b4]="${RUNG[wam-act-x0-h4]/train.batch_size=8/train.batch_size=4}"
+RUNG[wam-mem-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--memory none/}"
 ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-act-x0 wam-vid-x0 wam-ctx wam-mem-x0)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done
