@@ -286,7 +286,10 @@ def with_model(preset: Preset, model: str) -> Preset:
     window = m.backbone.window
     bc = BCConfig(window=window, frame_every=min(3, window))
     train = replace(preset.train, **BC_TRAIN.get(preset.name, BC_TRAIN["default"]))
-    return replace(preset, model=replace(m, memory=None, progress_head=False, bc=bc), train=train)
+    # the BC reference has its own chunk (model.bc.chunk, execute): the WAM's action horizon does not apply
+    backbone, flow = replace(m.backbone, action_horizon=1), replace(m.flow, execute_segments=1)
+    return replace(preset, model=replace(m, backbone=backbone, flow=flow, memory=None, progress_head=False, bc=bc),
+                   train=train)
 
 
 def with_variant(preset: Preset, variant: str) -> Preset:

@@ -57,6 +57,9 @@ RUNG[wam-act-x0-h4-1500]="${RUNG[wam-act-x0-h4]/train.steps=3000/train.steps=150
 # half the samples); and DiM-WAM's memory on it (the memory rung of the h4 recipe)
 RUNG[wam-act-x0-h4-b4]="${RUNG[wam-act-x0-h4]/train.batch_size=8/train.batch_size=4}"
 RUNG[wam-mem-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--memory none/}"
+# wam-act-x0-h4-b4 with the video loss back (wam-vid-x0's change: the future latents denoised beside the actions,
+# which still do not see the imagined frame)
+RUNG[wam-vid-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--set model.objective.lambda_video=0/--set model.objective.lambda_video=1}"
 ORDER=(bc bc-flow bc-flow-j4 bc-flow-x0 bc-j4 wam-act wam-act-reg wam-act-x0 wam-vid-x0 wam-ctx wam-mem-x0)
 rungs=("$@"); [ ${#rungs[@]} -gt 0 ] || rungs=("${ORDER[@]}")
 for r in "${rungs[@]}"; do [ -n "${RUNG[$r]+x}" ] || { echo "docs/ladder.sh: unknown rung '$r' (${ORDER[*]})" >&2; exit 2; }; done

@@ -43,6 +43,10 @@ def test_with_model_makes_a_memory_free_bc_preset_and_refuses_unknown_models():
     with pytest.raises(ValueError, match="execute"):
         BCConfig(chunk=4, execute=8)
     assert override(p, ["model.bc.chunk=4", "model.bc.execute=4"]).model.bc.chunk == 4
+    # a preset whose world action model predicts a longer action horizon: the BC keeps its own chunk
+    h4 = override(get_preset("default"), ["model.backbone.action_horizon=4", "model.flow.execute_segments=2"])
+    q = with_model(h4, "bc")
+    assert (q.model.backbone.action_horizon, q.model.flow.execute_segments) == (1, 1) and q.model.bc.chunk == 16
 
 
 def test_context_frames_are_every_nth_back_from_the_newest_clamped_at_frame_zero():
