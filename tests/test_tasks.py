@@ -76,7 +76,8 @@ def test_expert_succeeds_without_cameras(runs):
         assert np.all(np.isfinite(rec.steps["action"]))
         # the task's own verdict details, in the metadata beside success (e.g. why a rollout failed)
         details = {"observe_and_pick_up": {"moved_early": False}}.get(runs.name)
-        keys = {"rearrange_blocks": {"presses"}, "swap_blocks": {"stacked", "presses"}}.get(runs.name, set(details or ()))
+        keys = {"rearrange_blocks": {"presses"}, "swap_blocks": {"stacked", "presses"},
+                "cover_blocks": {"lift_order", "out_of_order"}}.get(runs.name, set(details or ()))
         assert set(info["outcome_details"]) == keys and (details is None or info["outcome_details"] == details)
         assert set(np.unique(rec.steps["action"][:, 7])) <= {-1.0, 1.0}  # binary gripper (paper action space)
 
@@ -367,4 +368,83 @@ def test_swap_T_fails_blue_put_down_at_the_wrong_heading():
     assert env.at_start_pose_of("red", "blue")  # the last move itself was right
     assert info["choice"] == wrong["heading"] != info["value"]
     assert info["stages_done"] == 1 and not info["success"]
+    env.close()
+
+
+def _cover(env, c, slot):
+    """cover_blocks: put the cover in front of block `slot` over it."""
+    from pipeline.tasks import expert as ex
+
+    block = f"block{slot}"
+    yield from env._take(c, f"cover{slot}")
+    yield from env._put(c, env.body_pos(block)[:2], ex.block_yaw(env.body_quat_xyzw(block)))
+
+
+def _uncover(env, c, slot):
+    """cover_blocks: lift the cover off block `slot` and put it back on its spot."""
+    from pipeline.tasks.cover_blocks import SPOTS
+
+    v = env.variant
+    yield from env._take(c, f"cover{slot}")
+    yield from env._put(c, SPOTS[slot] + np.array(v["jitter"][1][slot]), v["yaw"][1][slot])
+
+
+def test_cover_blocks_fails_uncovering_in_the_wrong_order():
+    """The memory-dependent choice gone wrong: all three covered left to right, then green's cover lifted first,
+    red's second, blue's last. Every block ends uncovered, but only the covering counts (three stages), and the
+    choice reads the order the lifts implied: green's cover taken for red's."""
+    from pipeline.tasks.cover_blocks import ORDERS
+
+    def moves(env, c):
+        for slot in range(3):
+            yield from _cover(env, c, slot)
+        red, green, blue = env.uncover_order()
+        for slot in (green, red, blue):
+            yield from _uncover(env, c, slot)
+
+    info, env = _scripted("cover_blocks", moves)
+    red, green, blue = env.uncover_order()
+    assert env.uncovered() == {0, 1, 2}  # every cover off all the same
+    assert info["outcome_details"] == {"lift_order": [green, red, blue], "out_of_order": True}
+    implied = [2, 2, 2]
+    implied[green], implied[red] = 0, 1
+    assert info["choice"] == ORDERS.index(tuple(implied)) != info["value"]
+    assert info["stages_done"] == 3 and not info["success"]
+    env.close()
+
+
+def test_cover_blocks_counts_its_stages_only_in_the_instructions_order():
+    """Issue 28's hole, in cover_blocks: the blocks covered right to left, then uncovered red, green, blue. The
+    uncovering is right and the end state is a success's, but the instruction says left to right: nothing is done."""
+    def moves(env, c):
+        for slot in (2, 1, 0):
+            yield from _cover(env, c, slot)
+        for slot in env.uncover_order():
+            yield from _uncover(env, c, slot)
+
+    info, env = _scripted("cover_blocks", moves)
+    assert env.uncovered() == {0, 1, 2} and info["choice"] == info["value"]  # the right colour order
+    assert info["outcome_details"]["out_of_order"] and info["stages_done"] == 0 and not info["success"]
+    env.close()
+
+
+def test_cover_blocks_does_not_credit_a_wrong_cover_put_back():
+    """RMBench fails any lift out of order: a wrong cover (green's) lifted and put back over its block, then the
+    right order. The later stages would hold, but a stage counts only while every lift was in order: three stages."""
+    from pipeline.tasks import expert as ex
+
+    def moves(env, c):
+        for slot in range(3):
+            yield from _cover(env, c, slot)
+        red, green, blue = env.uncover_order()
+        yield from env._take(c, f"cover{green}")
+        block = f"block{green}"
+        yield from env._put(c, env.body_pos(block)[:2], ex.block_yaw(env.body_quat_xyzw(block)))
+        for slot in (red, green, blue):
+            yield from _uncover(env, c, slot)
+
+    info, env = _scripted("cover_blocks", moves)
+    red, green, blue = env.uncover_order()
+    assert info["outcome_details"]["lift_order"] == [green, red, blue] and env.uncovered() == {0, 1, 2}
+    assert info["stages_done"] == 3 and not info["success"]
     env.close()

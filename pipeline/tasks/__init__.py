@@ -10,6 +10,7 @@ from pipeline.errors import DimwamError
 
 
 def _registry():
+    from pipeline.tasks.cover_blocks import CoverBlocks
     from pipeline.tasks.observe_and_pick_up import ObserveAndPickUp
     from pipeline.tasks.press_button import PressButton
     from pipeline.tasks.put_back_block import PutBackBlock
@@ -18,11 +19,11 @@ def _registry():
     from pipeline.tasks.swap_T import SwapT
 
     return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton,
-                                      SwapT)}
+                                      SwapT, CoverBlocks)}
 
 
 TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button",
-              "swap_T")
+              "swap_T", "cover_blocks")
 
 
 def resolve_tasks(names) -> list[str]:

@@ -138,6 +138,8 @@ class Block:
     half: float  # the cube's half-size; with `parts`, the half height (the body origin is then at mid height)
     rgba: tuple[float, float, float, float]
     parts: tuple = ()  # ((centre xyz, half-size xyz), ...) of boxes in the body frame, welded into one body
+    densities: tuple = ()  # kg/m^3 per part (default 400 each): e.g. a weighted knob puts the centre of mass at
+    # the grasp, which a body held elsewhere swings about in the fingers (cover_blocks)
 
 
 @dataclass
@@ -256,8 +258,8 @@ class MemoryTaskEnv(ManipulationEnv):
         self.fixtures[name] = Fixture(name, tuple(pos), tuple(half), tuple(rgba), collide, z)
         return self.fixtures[name]
 
-    def add_block(self, name, half, rgba, parts=()) -> Block:
-        self.blocks[name] = Block(name, half, tuple(rgba), tuple(parts))
+    def add_block(self, name, half, rgba, parts=(), densities=()) -> Block:
+        self.blocks[name] = Block(name, half, tuple(rgba), tuple(parts), tuple(densities))
         return self.blocks[name]
 
     def _load_model(self):
@@ -287,6 +289,8 @@ class MemoryTaskEnv(ManipulationEnv):
                                       geom_locations=[list(c) for c, _ in b.parts],
                                       geom_sizes=[list(h) for _, h in b.parts], locations_relative_to_center=True,
                                       rgba=list(b.rgba), density=400, geom_frictions=[[1.5, 0.005, 1e-4]] * len(b.parts))
+                for i, density in enumerate(b.densities):  # the collision geoms carry the mass
+                    find_elements(obj.get_obj(), tags="geom", attribs={"name": f"{b.name}_g{i}"}).set("density", str(density))
             else:
                 obj = BoxObject(name=b.name, size=[b.half] * 3, rgba=list(b.rgba), density=400, friction=[1.5, 0.005, 1e-4])
             self._objects[b.name] = obj
