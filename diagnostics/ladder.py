@@ -63,6 +63,8 @@ RUNGS = {
     "wam-act-x0-h4-1500": ("wam-act-x0-h4", "half the steps (1,500; the same cosine schedule over them)"),
     "wam-act-x0-h4-b4": ("wam-act-x0-h4", "half the batch (4 windows per step instead of 8: half the step cost and "
                                           "half the samples, the same 3,000 steps)"),
+    "wam-act-x0-h4-bf16": ("wam-act-x0-h4", "the loss's forward pass under bfloat16 autocast (train.precision bf16; "
+                                            "weights, gradients and optimiser fp32)"),
     "wam-vid-x0-h4-b4": ("wam-act-x0-h4-b4", "the video loss back (lambda_video 1: the future latents denoised beside "
                                             "the actions, which still do not see the imagined frame)"),
     "wam-mem-x0-h4-b4": ("wam-act-x0-h4-b4", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "

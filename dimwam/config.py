@@ -135,6 +135,7 @@ class ModelConfig:
 
 
 LR_SCHEDULES = ("constant", "cosine")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -152,6 +153,9 @@ class TrainConfig:
     lr_schedule: str = "constant"
     grad_clip: float = 1.0  # global gradient-norm clip (LingBot-VA clips at 2.0)
     seed: int = 0  # torch seed of the run
+    # the loss's forward pass under autocast: "fp32" (none) or "bf16" (torch.autocast with bfloat16 on the training
+    # device; the weights, gradients and optimiser stay fp32): ~1.3x a CPU step where the CPU has AVX512-BF16
+    precision: str = "fp32"
 
     def __post_init__(self):
         for name in ("lr", "grad_clip"):
@@ -164,6 +168,8 @@ class TrainConfig:
             raise ValueError("TrainConfig.weight_decay and warmup must be >= 0")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 @dataclass(frozen=True)

@@ -57,6 +57,9 @@ RUNG[wam-act-x0-h4-1500]="${RUNG[wam-act-x0-h4]/train.steps=3000/train.steps=150
 # half the samples); and DiM-WAM's memory on it (the memory rung of the h4 recipe)
 RUNG[wam-act-x0-h4-b4]="${RUNG[wam-act-x0-h4]/train.batch_size=8/train.batch_size=4}"
 RUNG[wam-mem-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--memory none/}"
+# the step cost without fewer samples: wam-act-x0-h4 with the loss's forward pass under bfloat16 autocast
+# (train.precision; ~1.3x a CPU step here)
+RUNG[wam-act-x0-h4-bf16]="${RUNG[wam-act-x0-h4]} --set train.precision=bf16"
 # wam-act-x0-h4-b4 with the video loss back (wam-vid-x0's change: the future latents denoised beside the actions,
 # which still do not see the imagined frame)
 RUNG[wam-vid-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--set model.objective.lambda_video=0/--set model.objective.lambda_video=1}"

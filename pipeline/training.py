@@ -280,7 +280,8 @@ def _train(out, preset, episodes, run, steps, resume, checkpoint_every, on_step,
         for _ in range(tc.grad_accum):
             batch = batch_windows(episodes, S, tc.batch_size, gen, preset.model.backbone.action_horizon)
             batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
-            loss, terms = net(batch, gen)
+            with torch.autocast(torch.device(dev).type, dtype=torch.bfloat16, enabled=tc.precision == "bf16"):
+                loss, terms = net(batch, gen)
             (loss / tc.grad_accum).backward()
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v) / tc.grad_accum

@@ -245,6 +245,21 @@ def test_set_changes_the_preset_and_is_recorded(encoded, tmp_path):
                               "--set", "train.lr=0.002"), "preset.model.backbone.patch: 1 -> 2", "--set")
     assert_user_error(run_cli("train", encoded, "--out", tmp_path / "x", "--preset", "debug", "--set",
                               "model.backbone.pach=1"), "did you mean 'patch'")
+    assert_user_error(run_cli("train", encoded, "--out", tmp_path / "x", "--preset", "debug", "--set",
+                              "train.precision=fp16"), "precision", "bf16")
+
+
+def test_bf16_precision_trains_under_autocast_and_keeps_fp32_weights(encoded, tmp_path):
+    """train.precision=bf16: the same step's loss moves (the forward ran in bfloat16), the weights stay float32."""
+    losses = {}
+    for prec in ("fp32", "bf16"):
+        ck = tmp_path / prec
+        p = run_cli("train", encoded, "--out", ck, "--preset", "debug", "--steps", 1, "--set", f"train.precision={prec}")
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert json.loads((ck / "config.json").read_text())["preset"]["train"]["precision"] == prec
+        losses[prec] = json.loads((ck / "metrics.jsonl").read_text().splitlines()[0])["loss_total"]
+        assert {t.dtype for t in load_file(ck / "weights.safetensors").values()} == {torch.float32}
+    assert losses["fp32"] != losses["bf16"] and losses["bf16"] == pytest.approx(losses["fp32"], rel=0.05)
 
 
 def test_lr_schedules():
