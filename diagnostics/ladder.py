@@ -65,6 +65,8 @@ RUNGS = {
                                           "half the samples, the same 3,000 steps)"),
     "wam-act-x0-h4-bf16": ("wam-act-x0-h4", "the loss's forward pass under bfloat16 autocast (train.precision bf16; "
                                             "weights, gradients and optimiser fp32)"),
+    "wam-act-x0-h4-g4": ("wam-act-x0-h4", "the predicted chunk packed 4 actions per noisy token (model.backbone."
+                                          "actions_per_token 4: 4 noisy action tokens per segment instead of 16)"),
     "wam-vid-x0-h4-b4": ("wam-act-x0-h4-b4", "the video loss back (lambda_video 1: the future latents denoised beside "
                                             "the actions, which still do not see the imagined frame)"),
     "wam-mem-x0-h4-b4": ("wam-act-x0-h4-b4", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "

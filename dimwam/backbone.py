@@ -65,6 +65,11 @@ class BackboneConfig:
     # H: segments of actions each segment's noisy action tokens carry (J H of them: the J leading to its frame,
     # then the next J (H - 1)); 1 = LingBot-VA's recipe, > 1 a longer chunk (not LingBot-VA's; dimwam/wam.py)
     action_horizon: int = 1
+    # G: noisy actions per noisy action token (the predicted chunk's J H actions as J H / G tokens; G must divide
+    # J); 1 = one token per action, as LingBot-VA. The clean (executed) action tokens stay one per action, so the
+    # action history and its dropout are unchanged. Not in LingBot-VA: G > 1 cuts the tokens of a long chunk
+    # (H = 4: 16 noisy action tokens per segment -> 4 at G = 4; docs/design.md, "Action horizon")
+    actions_per_token: int = 1
     window: int = observation.WINDOW  # W: segments of local context a token can see, its own included (paper: 30)
     text_vocab: int = 1024  # hashed word vocabulary of the instruction embedding
     text_len: int = 32  # instruction tokens kept (BOS + words), longer instructions are truncated
@@ -73,8 +78,8 @@ class BackboneConfig:
 
     def __post_init__(self):
         for name in ("d_model", "layers", "heads", "ffn_mult", "latent_channels", "latent_size", "cameras",
-                     "patch", "action_dim", "actions_per_segment", "action_horizon", "window", "text_len",
-                     "freq_dim"):
+                     "patch", "action_dim", "actions_per_segment", "action_horizon", "actions_per_token", "window",
+                     "text_len", "freq_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.d_model % self.heads:
@@ -83,6 +88,9 @@ class BackboneConfig:
             raise ValueError(f"head dim d_model/heads must be even and >= 8 for 3-axis RoPE, got {self.head_dim}")
         if self.latent_size % self.patch:
             raise ValueError(f"BackboneConfig.latent_size ({self.latent_size}) must be divisible by patch ({self.patch})")
+        if self.actions_per_segment % self.actions_per_token:
+            raise ValueError(f"BackboneConfig.actions_per_token ({self.actions_per_token}) must divide "
+                             f"actions_per_segment ({self.actions_per_segment}): a token packs actions of one segment")
         if self.text_vocab < 3:
             raise ValueError(f"BackboneConfig.text_vocab must be >= 3 (pad, BOS, words), got {self.text_vocab}")
         if self.freq_dim % 2:
@@ -96,6 +104,11 @@ class BackboneConfig:
     def chunk_actions(self) -> int:
         """Jh = J x action_horizon: noisy action tokens per segment (the predicted chunk); the clean (executed) ones stay J."""
         return self.actions_per_segment * self.action_horizon
+
+    @property
+    def noisy_action_tokens(self) -> int:
+        """Jh / G: noisy action tokens per segment."""
+        return self.chunk_actions // self.actions_per_token
 
     @property
     def tokens_per_frame(self) -> int:
@@ -323,6 +336,9 @@ class Backbone(nn.Module):
         D, C, p = cfg.d_model, cfg.latent_channels, cfg.patch
         self.patch_embed = nn.Linear(C * p * p, D)
         self.action_embed = nn.Linear(cfg.action_dim, D)
+        G = cfg.actions_per_token
+        if G > 1:  # the noisy chunk packed G actions per token: its own embedder (the clean actions keep theirs)
+            self.noisy_action_embed = nn.Linear(G * cfg.action_dim, D)
         self.time_video = TimestepEmbedding(cfg)
         self.time_action = TimestepEmbedding(cfg)
         self.text = TextEncoder(cfg)
@@ -331,7 +347,7 @@ class Backbone(nn.Module):
         self.norm_out = nn.LayerNorm(D, eps=1e-6, elementwise_affine=False)
         self.table_out = nn.Parameter(torch.zeros(2, D))
         self.video_out = nn.Linear(D, C * p * p)
-        self.action_out = nn.Linear(D, cfg.action_dim)
+        self.action_out = nn.Linear(D, G * cfg.action_dim)
         for head in (self.video_out, self.action_out):  # adaLN-Zero: the model starts at v = 0
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
@@ -403,12 +419,20 @@ class Backbone(nn.Module):
 
     def action_tokens(self, actions, sigma, frame, segment, noisy: bool) -> Tokens:
         """actions (B, S, n, A) normalised (n = J clean, or Jh noisy), sigma (B, S), frame (B, S), segment (S,)
-        -> Tokens of S n tokens."""
-        B, S, J, _ = actions.shape
-        x = self.action_embed(actions).flatten(1, 2)  # (B, S J, D)
+        -> Tokens of S n tokens, or of S n / G noisy ones (G = actions_per_token: G consecutive actions per token,
+        at the mean of their positions)."""
+        B, S, J, A = actions.shape
+        pos = self._positions_action(frame, J)  # (B, S J, 3)
+        G = self.cfg.actions_per_token if noisy else 1
+        if G > 1:
+            J //= G
+            x = self.noisy_action_embed(actions.reshape(B, S, J, G * A)).flatten(1, 2)  # (B, S J / G, D)
+            pos = pos.reshape(B, S * J, G, 3).mean(2)  # (B, S J / G, 3)
+        else:
+            x = self.action_embed(actions).flatten(1, 2)  # (B, S J, D)
         temb, mod = self.time_action(sigma)  # (B, S, D), (B, S, 6, D)
         n = S * J
-        return Tokens(x, temb.repeat_interleave(J, 1), mod.repeat_interleave(J, 1), self._positions_action(frame, J),
+        return Tokens(x, temb.repeat_interleave(J, 1), mod.repeat_interleave(J, 1), pos,
                       segment.repeat_interleave(J), torch.ones(n, dtype=torch.bool, device=x.device),
                       torch.full((n,), noisy, dtype=torch.bool, device=x.device))
 
@@ -471,6 +495,6 @@ class Backbone(nn.Module):
         return self.unpatchify(out)  # (B, S, V, C, h, w)
 
     def action_head(self, hidden):
-        """hidden (B, S Jh, D) of noisy action tokens -> velocity (B, S, Jh, A)."""
+        """hidden (B, S Jh / G, D) of noisy action tokens -> velocity (B, S, Jh, A)."""
         B = hidden.shape[0]
         return self.action_out(hidden).reshape(B, -1, self.cfg.chunk_actions, self.cfg.action_dim)  # (B, S, Jh, A)

@@ -284,7 +284,7 @@ class WorldActionModel(ActionBounds):
         B, S = frame.shape
         seg = torch.arange(S, device=frame.device)  # window-relative segment ids for the mask
         f = frame.float()
-        nv, na = S * c.tokens_per_frame, S * c.chunk_actions  # noisy video and noisy action tokens
+        nv, na = S * c.tokens_per_frame, S * c.noisy_action_tokens  # noisy video and noisy action tokens
         # noisy_video None: no noisy video tokens (nothing but their own outputs sees them: the noisy actions are
         # another block), the exact action predictions at two thirds of the tokens; the video output is None
         o = nv if noisy_video is not None else 0  # where the clean video starts

@@ -60,6 +60,10 @@ RUNG[wam-mem-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--memory none/}"
 # the step cost without fewer samples: wam-act-x0-h4 with the loss's forward pass under bfloat16 autocast
 # (train.precision; ~1.3x a CPU step here)
 RUNG[wam-act-x0-h4-bf16]="${RUNG[wam-act-x0-h4]} --set train.precision=bf16"
+# the step cost without fewer samples: wam-act-x0-h4 with the predicted chunk packed 4 actions per token (one per
+# segment it covers: 4 noisy action tokens per segment instead of 16; model.backbone.actions_per_token;
+# ~1.9x a step, bench/action_tokens.py)
+RUNG[wam-act-x0-h4-g4]="${RUNG[wam-act-x0-h4]} --set model.backbone.actions_per_token=4"
 # wam-act-x0-h4-b4 with the video loss back (wam-vid-x0's change: the future latents denoised beside the actions,
 # which still do not see the imagined frame)
 RUNG[wam-vid-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--set model.objective.lambda_video=0/--set model.objective.lambda_video=1}"

@@ -874,8 +874,8 @@ def test_the_history_noise_level_conditions_the_clean_tokens():
 H, E = 4, 2
 
 
-def _horizon(cfg: ModelConfig = DEBUG, horizon: int = H, execute: int = E) -> ModelConfig:
-    return replace(cfg, backbone=replace(cfg.backbone, action_horizon=horizon),
+def _horizon(cfg: ModelConfig = DEBUG, horizon: int = H, execute: int = E, per_token: int = 1) -> ModelConfig:
+    return replace(cfg, backbone=replace(cfg.backbone, action_horizon=horizon, actions_per_token=per_token),
                    flow=replace(cfg.flow, execute_segments=execute))
 
 
@@ -893,8 +893,10 @@ def test_action_blocks_with_a_horizon_carry_the_next_segments_actions():
     assert torch.equal(action_blocks(actions, F, J, horizon=1)[0], action_blocks(actions, F, J)[0])
 
 
-def test_horizon_loss_backpropagates_with_a_chunk_of_J_H_noisy_actions_and_J_clean_ones():
-    cfg = _horizon()
+@pytest.mark.parametrize("per_token", [1, 4])
+def test_horizon_loss_backpropagates_with_a_chunk_of_J_H_noisy_actions_and_J_clean_ones(per_token):
+    """per_token = G: the noisy chunk as J H / G tokens of G actions (4: one per segment it covers)."""
+    cfg = _horizon(per_token=per_token)
     c = cfg.backbone
     m = _model(cfg)  # away from the adaLN-Zero start, so the gradient reaches the embeddings
     batch = _batch(F=9)
@@ -902,8 +904,10 @@ def test_horizon_loss_backpropagates_with_a_chunk_of_J_H_noisy_actions_and_J_cle
     total, terms = m.loss(batch, generator=torch.Generator().manual_seed(0))
     assert set(terms) == {"video", "action", "div", "prog", "total"} and torch.isfinite(total)
     total.backward()
-    for name in ("backbone.action_out.weight", "backbone.action_embed.weight", "backbone.video_out.weight"):
+    packed = ("backbone.noisy_action_embed.weight",) if per_token > 1 else ()
+    for name in ("backbone.action_out.weight", "backbone.action_embed.weight", "backbone.video_out.weight") + packed:
         assert m.get_parameter(name).grad.abs().sum() > 0, name
+    assert m.backbone.action_out.out_features == per_token * c.action_dim and c.noisy_action_tokens == 4 * H // per_token
     seen = []
     _spy_denoise_window(m, seen)
     m.loss(batch, generator=torch.Generator().manual_seed(0))
@@ -944,12 +948,12 @@ def test_horizon_targets_past_the_window_are_the_episodes_actions_and_padding_is
         assert torch.allclose(loss(masked["base"]), loss(masked["later"]), atol=1e-7)
 
 
-@pytest.mark.parametrize("variant", ["debug", "debug/lingbot-va"])
-def test_horizon_stream_predicting_every_E_segments_equals_the_training_forward(variant):
+@pytest.mark.parametrize("variant,per_token", [("debug", 1), ("debug/lingbot-va", 1), ("debug", 4), ("debug/lingbot-va", 2)])
+def test_horizon_stream_predicting_every_E_segments_equals_the_training_forward(variant, per_token):
     """H = 4, E = 2: the stream observes every segment and predicts at segments 1, 3, 5, ...; each prediction is
     the training forward's at that segment on the same inputs and noise, the whole chunk of J H actions, of which
-    `predict` returns the first E J to execute."""
-    cfg = _horizon(get_preset(variant).model)
+    `predict` returns the first E J to execute; also with the chunk packed G = per_token actions per token."""
+    cfg = _horizon(get_preset(variant).model, per_token=per_token)
     J, Jh = cfg.backbone.actions_per_segment, cfg.backbone.chunk_actions
     m = _model(cfg)
     m.set_action_stats(torch.linspace(-2, 0, 8), torch.linspace(1, 3, 8))
@@ -992,11 +996,13 @@ def test_action_horizon_and_executed_segments_are_checked_in_one_line():
 
     old = config_to_dict(d)  # a checkpoint's config from before the two fields: H = E = 1
     del old["model"]["backbone"]["action_horizon"], old["model"]["flow"]["execute_segments"]
+    del old["model"]["backbone"]["actions_per_token"]
     assert config_from_dict(Preset, old) == d
     for bad, needle in [(["model.backbone.action_horizon=0"], "action_horizon must be >= 1, got 0"),
                         (["model.flow.execute_segments=0"], "execute_segments must be >= 1, got 0"),
                         (["model.backbone.action_horizon=2", "model.flow.execute_segments=3"],
-                         r"execute_segments \(3\) must be <= backbone.action_horizon \(2\)")]:
+                         r"execute_segments \(3\) must be <= backbone.action_horizon \(2\)"),
+                        (["model.backbone.actions_per_token=3"], r"actions_per_token \(3\) must divide")]:
         with pytest.raises(PresetError, match=needle) as err:
             override(d, bad)
         assert "\n" not in str(err.value)
