@@ -154,7 +154,7 @@ class TrainConfig:
     grad_clip: float = 1.0  # global gradient-norm clip (LingBot-VA clips at 2.0)
     seed: int = 0  # torch seed of the run
     # the loss's forward pass under autocast: "fp32" (none) or "bf16" (torch.autocast with bfloat16 on the training
-    # device; the weights, gradients and optimiser stay fp32): ~1.3x a CPU step where the CPU has AVX512-BF16
+    # device; the weights, gradients and optimiser stay fp32); not in a recipe yet (docs/design.md, "Training precision")
     precision: str = "fp32"
 
     def __post_init__(self):
