@@ -105,6 +105,7 @@ def test_balanced_seeds_split_the_answers_evenly():
         balanced_seeds(2, 0, lambda s: 7, (0, 1))
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_balanced_collection_holds_each_answer_equally(cli, user_error, tmp_path):
     """`collect --balance` on rearrange_blocks: two episodes, one per mat, from the first seeds that give each;
     the dataset records the choice, and resuming it without --balance is refused with nothing lost."""

@@ -249,6 +249,7 @@ def test_kill_then_resume_reaches_exactly_n(tmp_path, cli):
     assert _store(out).n_episodes == n
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_worker_that_dies_natively_is_replaced(tmp_path, cli):
     """DIMWAM_TEST_CRASH_SEED makes the worker os.abort() once on that seed (pipeline/collect.py)."""
     n, out = 2, tmp_path / "out"

@@ -97,6 +97,7 @@ def test_config_validation():
     assert EncoderConfig().latent_size == 8 and EncoderConfig(image_size=128).latent_size == 16
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_detail_weights_single_out_small_objects_and_the_weighted_fit_keeps_them_better():
     from dimwam.encoder import detail_weights
 

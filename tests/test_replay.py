@@ -560,6 +560,7 @@ def _suite(run, tmp_path, **env):
                           timeout=600, env={**os.environ, **env})
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     """MODELS picks configurations of the one implementation (the Table IV ablation among them); a rerun keeps
     the finished trainings and rollouts."""
@@ -634,6 +635,7 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     assert ("replay:" + b, "end") in t and ("replay:" + a, "start") not in t
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_decision_choice_diagnostic_on_held_out_demonstrations(run, cli, tmp_path):
     """diagnostics/decision_choice.py on the module's checkpoints: a held-out demonstration (seed 1) is scored against
     the training one (seed 0); with one reference value every row is right exactly when the values agree. A

@@ -428,6 +428,7 @@ def test_cover_blocks_counts_its_stages_only_in_the_instructions_order():
     env.close()
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_cover_blocks_does_not_credit_a_wrong_cover_put_back():
     """RMBench fails any lift out of order: a wrong cover (green's) lifted and put back over its block, then the
     right order. The later stages would hold, but a stage counts only while every lift was in order: three stages."""

@@ -177,6 +177,7 @@ def test_empty_dataset_is_refused(tmp_path):
     assert_user_error(run_cli("train", tmp_path / "e", "--out", tmp_path / "x", "--preset", "debug"), "no episodes")
 
 
+@pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_ddp_two_cpu_processes(encoded, tmp_path):
     """The same command under torchrun with 2 CPU processes (gloo) trains and writes one checkpoint."""
     ck = tmp_path / "ddp"
