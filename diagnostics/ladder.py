@@ -71,6 +71,8 @@ RUNGS = {
                                             "the actions, which still do not see the imagined frame)"),
     "wam-mem-x0-h4-b4": ("wam-act-x0-h4-b4", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "
                                             "preset's), on the balanced data"),
+    "wam-mem-x0-h4-g4": ("wam-act-x0-h4-g4", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "
+                                            "preset's)"),
     "wam-mem-x0": ("wam-act-x0", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default preset's)"),
     "wam-mem-x0-1500": ("wam-act-x0-1500", "DiM-WAM's memory: 8 x 12 DHEM and the progress head (the default "
                                            "preset's), at 1,500 steps"),

@@ -12,7 +12,7 @@
 # The table: `python diagnostics/ladder.py OUT` (rung, change, stage counts, chunk error, training time, command).
 # Settings (environment): EPISODES [20]  CKPT [data/ckpt/ladder]  OUT [data/eval/ladder]  DATA [data]
 #   HELDOUT [data/heldout]  LOGS [data/logs]  FULL [1]: the full-task rollouts (0: skip them)
-#   HANDOVER []: also EPISODES rollouts with `dimwam replay --handover HANDOVER` (e.g. decision) into OUT
+#   TRAIN_THREADS [1]: torch threads of the training  HANDOVER []: also EPISODES rollouts with `dimwam replay --handover HANDOVER` (e.g. decision) into OUT
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-20}; CKPT=${CKPT:-data/ckpt/ladder}; OUT=${OUT:-data/eval/ladder}; DATA=${DATA:-data}
@@ -64,6 +64,8 @@ RUNG[wam-act-x0-h4-bf16]="${RUNG[wam-act-x0-h4]} --set train.precision=bf16"
 # segment it covers: 4 noisy action tokens per segment instead of 16; model.backbone.actions_per_token;
 # ~1.9x a step, bench/action_tokens.py)
 RUNG[wam-act-x0-h4-g4]="${RUNG[wam-act-x0-h4]} --set model.backbone.actions_per_token=4"
+# DiM-WAM's memory (8 x 12 DHEM and the progress head) on wam-act-x0-h4-g4: the memory rung at the full batch
+RUNG[wam-mem-x0-h4-g4]="${RUNG[wam-act-x0-h4-g4]/--memory none/}"
 # wam-act-x0-h4-b4 with the video loss back (wam-vid-x0's change: the future latents denoised beside the actions,
 # which still do not see the imagined frame)
 RUNG[wam-vid-x0-h4-b4]="${RUNG[wam-act-x0-h4-b4]/--set model.objective.lambda_video=0/--set model.objective.lambda_video=1}"
@@ -75,7 +77,7 @@ for r in "${rungs[@]}"; do
   ck=$CKPT/$task/$r
   printf '\n== %s %s: train %s\n' "$task" "$r" "$(date -u +%FT%TZ)" >> "$LOGS/ladder_$task.log"
   # shellcheck disable=SC2086
-  OMP_NUM_THREADS=1 dimwam train "$DATA/$dir" --out "$ck" --resume ${RUNG[$r]} >> "$LOGS/ladder_$task.log" 2>&1
+  OMP_NUM_THREADS=${TRAIN_THREADS:-1} dimwam train "$DATA/$dir" --out "$ck" --resume ${RUNG[$r]} >> "$LOGS/ladder_$task.log" 2>&1
   python - "$ck" "$OUT/train_${task}_$r.json" "dimwam train $DATA/$dir --out $ck ${RUNG[$r]}" <<'PY'
 import json, sys
 rows = [json.loads(x) for x in open(f"{sys.argv[1]}/metrics.jsonl") if x.strip()]
