@@ -252,23 +252,28 @@ class SelfAttention(nn.Module):
         return self.to_out(out.transpose(1, 2).flatten(2)), (k, v)  # (B, L, D)
 
     def _partitioned(self, q, k, v, lay: Layout, memory):
-        """Attention of `Layout`: clean queries over clean keys; per segment, noisy queries over [clean | own | memory]."""
+        """Attention of `Layout`: clean queries over clean keys; per segment, noisy queries over [clean | own | memory].
+
+        The noisy queries' softmax is written out over the three key groups, each scored where it lies (all clean
+        keys at once, the segment's own noisy tokens and memory per segment): no per-segment copy of the clean
+        keys and values is made, which is what the step cost was on CPU (their copy and its backward's zero-fill
+        outweighed the attention; `bench/partition.py`). The same attention as one softmax under `mask_noisy`.
+        """
         B, H, L, E = q.shape
         S, n = lay.noisy.shape
         kc, vc = k[:, :, lay.clean], v[:, :, lay.clean]  # (B, H, Lc, E)
+        Lc = kc.shape[2]
         out_c = F.scaled_dot_product_attention(q[:, :, lay.clean], kc, vc, attn_mask=lay.mask_clean[:, None])
-        group = lambda t: t[:, :, lay.noisy].permute(0, 2, 1, 3, 4)  # noqa: E731 (B, H, L, E) -> (B, S, H, n, E)
-        qn = group(q).reshape(B * S, H, n, E)  # (B S, H, n, E)
-        keys = [kc[:, None].expand(B, S, H, -1, E), group(k)]
-        vals = [vc[:, None].expand(B, S, H, -1, E), group(v)]
+        qn = q[:, :, lay.noisy] * E ** -0.5  # (B, H, S, n, E)
+        kn, vn = k[:, :, lay.noisy], v[:, :, lay.noisy]  # (B, H, S, n, E) each segment's own noisy tokens
+        scores = [(qn.flatten(2, 3) @ kc.transpose(-1, -2)).unflatten(2, (S, n)),  # (B, H, S, n, Lc)
+                  qn @ kn.transpose(-1, -2)]  # (B, H, S, n, n)
+        if memory is not None:  # (B, H, S, M, E) each: the memory read for each segment
+            scores.append(qn @ memory[0].transpose(-1, -2))  # (B, H, S, n, M)
+        w = torch.cat(scores, -1).masked_fill(~lay.mask_noisy[:, None], float("-inf")).softmax(-1)
+        out_n = (w[..., :Lc].flatten(2, 3) @ vc + (w[..., Lc:Lc + n] @ vn).flatten(2, 3))  # (B, H, S n, E)
         if memory is not None:
-            keys.append(memory[0].transpose(1, 2))  # (B, S, H, M, E)
-            vals.append(memory[1].transpose(1, 2))  # (B, S, H, M, E)
-        kn = torch.cat(keys, 3).reshape(B * S, H, -1, E)  # (B S, H, Lc + n + M, E)
-        vn = torch.cat(vals, 3).reshape(B * S, H, -1, E)  # (B S, H, Lc + n + M, E)
-        mask = lay.mask_noisy.expand(B, -1, -1, -1).reshape(B * S, 1, n, -1)  # (B S, 1, n, Lc + n + M)
-        out_n = F.scaled_dot_product_attention(qn, kn, vn, attn_mask=mask)  # (B S, H, n, E)
-        out_n = out_n.reshape(B, S, H, n, E).permute(0, 2, 1, 3, 4).reshape(B, H, S * n, E)  # (B, H, S n, E)
+            out_n = out_n + (w[..., Lc + n:] @ memory[1]).flatten(2, 3)
         out = q.new_zeros(B, H, L, E).index_copy(2, lay.clean, out_c).index_copy(2, lay.noisy.flatten(), out_n)  # (B, H, L, E)
         return self.to_out(out.transpose(1, 2).flatten(2))  # (B, L, D)
 
