@@ -58,6 +58,10 @@ def main():
     impls = {"copied keys (before)": copied_keys, "written-out softmax": SelfAttention._partitioned}
     for label, preset in (("DiM-WAM 8x12", get_preset("default")), ("no memory", with_memory(get_preset("default"), "none"))):
         m, b, opt, _, _ = _train_setup(preset, args.batch, args.frames)
+        with torch.no_grad():  # adaLN-Zero starts every block's gates at 0: give them weight, so that the
+            for p in m.parameters():  # attention reaches the loss and the printed losses compare the two paths
+                if not p.any():
+                    p.normal_(0, 0.05)
         times, losses = {k: [] for k in impls}, {}
         for i in range(args.steps + 1):
             for name, fn in impls.items():
