@@ -15,7 +15,8 @@
 #                                                             SET="model.objective.action_history_dropout=1
 #                                                             model.objective.skip_video_prob=1 train.steps=6000"
 #   MODELS [lingbot-va dimwam]   the models, each a configuration of one implementation: lingbot-va (no
-#                   memory), dimwam (8x12 with progress head), 1x32, 4x8, 8x12-noprog; the paper's Table IV
+#                   memory), dimwam (8x12 with progress head), bc (the behaviour-cloning reference, memory-free),
+#                   1x32, 4x8, 8x12-noprog; the paper's Table IV
 #                   ablation is MODELS="1x32 4x8 dimwam 8x12-noprog" (a dimwam already trained in CKPT is reused)
 #   JOBS [2]        trainings at once, across tasks (one core each)
 #   WORKERS [2]     rollout processes                LOGS [data/logs] (appended to)   PRESET [default]
@@ -33,7 +34,8 @@ sets=(); for s in $SET; do sets+=(--set "$s"); done
 model_args() {  # the `dimwam train` options that make each model: the preset's own memory, or one of its variants
   case $1 in
     dimwam) echo "--preset $PRESET" ;; lingbot-va|1x32|4x8|8x12-noprog) echo "--preset $PRESET/$1" ;;
-    *) echo "docs/suite.sh: unknown model '$1' in MODELS (lingbot-va dimwam 1x32 4x8 8x12-noprog)" >&2; exit 2 ;;
+    bc) echo "--preset $PRESET --model bc" ;;
+    *) echo "docs/suite.sh: unknown model '$1' in MODELS (lingbot-va dimwam bc 1x32 4x8 8x12-noprog)" >&2; exit 2 ;;
   esac
 }
 for m in $MODELS; do model_args "$m" > /dev/null; done

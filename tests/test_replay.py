@@ -564,7 +564,7 @@ def _suite(run, tmp_path, **env):
 def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     """MODELS picks configurations of the one implementation (the Table IV ablation among them); a rerun keeps
     the finished trainings and rollouts."""
-    models = ["lingbot-va", "4x8", "8x12-noprog"]
+    models = ["lingbot-va", "bc", "4x8", "8x12-noprog"]
     proc = _suite(run, tmp_path, MODELS=" ".join(models))
     assert proc.returncode == 0, proc.stderr[-3000:]
     memory = {m: json.loads((tmp_path / "ckpt" / TASK / m / "config.json").read_text())["preset"]["model"]
@@ -572,6 +572,7 @@ def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     assert memory["lingbot-va"]["memory"] is None
     assert (memory["4x8"]["memory"]["banks"], memory["4x8"]["memory"]["slots"]) == (4, 8)
     assert memory["8x12-noprog"]["memory"] is not None and memory["8x12-noprog"]["progress_head"] is False
+    assert memory["bc"]["bc"] is not None and memory["bc"]["memory"] is None and memory["lingbot-va"]["bc"] is None
     table = (tmp_path / "eval" / "results.md").read_text()
     assert all(f" {m} " in table.splitlines()[2] for m in models), table
     logged = (tmp_path / "eval" / "rollouts.jsonl").read_text()
