@@ -325,11 +325,23 @@ def _debug() -> Preset:
 
 
 def _default() -> Preset:
+    """The CPU-scale recipe of issue 22's ladder (docs/design.md, "The default recipe"; docs/results.md, "The
+    ladder"): the rungs that keep the motor skill, each a declared deviation from the paper's training."""
     return Preset(
         name="default",
         encoder=EncoderConfig(),
-        model=ModelConfig(),
-        train=TrainConfig(),
+        model=ModelConfig(
+            # 16-action chunks at J = 4 (4 segments), 8 executed per decision, as the BC reference; the predicted
+            # chunk packed 4 actions per noisy token (the step ~1.6x cheaper)
+            backbone=BackboneConfig(action_horizon=4, actions_per_token=4),
+            flow=FlowConfig(action_prediction="sample", execute_segments=2),  # the clean-chunk flow
+            # the actions' loss alone (no noisy video tokens), no history augmentations; the actions never see
+            # an imagined frame and always a hidden executed-action history (the suite's settings before)
+            objective=ObjectiveConfig(lambda_video=0.0, skip_video_prob=1.0, action_history_dropout=1.0,
+                                      noisy_history_p=0.0, kv_dropout=0.0),
+        ),
+        # the BC reference's optimiser and sample budget: 3,000 steps of 8 windows, cosine, light weight decay
+        train=TrainConfig(lr=1e-3, batch_size=8, steps=3000, warmup=100, lr_schedule="cosine", weight_decay=1e-4),
         data=DataConfig(),
     )
 

@@ -223,7 +223,7 @@ def test_kill_then_resume_reaches_exactly_n(tmp_path, cli):
     with open(tmp_path / "stderr.txt", "w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "stages", *map(str, args)], cwd=ROOT, stdout=subprocess.DEVNULL,
                                 stderr=err, start_new_session=True)  # own process group: kill it with its workers
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 900  # a loaded machine collects an episode in minutes
         while _committed(out / STORE_NAME) < 2 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
         os.killpg(proc.pid, signal.SIGKILL)
