@@ -42,7 +42,14 @@ def _expert(env, seed):
     return rec, np.array(env.sim.data.qpos)
 
 
-@pytest.fixture(scope="module", params=TASK_NAMES)
+# tasks whose contract tests below run in the slow tier only (the default tier's ~10 min budget on 2 cores):
+# battery_try's two expert episodes (seeds 1 and 0: two and three turns, ~2,650 steps) and its replay took 325 s
+# beside two trainings (~28 s of CPU); test_collect and a wrong-behaviour check still run it in the default tier
+SLOW_CONTRACT = ("battery_try",)
+
+
+@pytest.fixture(scope="module", params=[pytest.param(n, marks=pytest.mark.slow if n in SLOW_CONTRACT else ())
+                                        for n in TASK_NAMES])
 def runs(request):
     """Per task: one env and the expert episodes of FAST_SEEDS, run back to back in that env."""
     env = make_task(request.param)
@@ -77,7 +84,9 @@ def test_expert_succeeds_without_cameras(runs):
         # the task's own verdict details, in the metadata beside success (e.g. why a rollout failed)
         details = {"observe_and_pick_up": {"moved_early": False}}.get(runs.name)
         keys = {"rearrange_blocks": {"presses"}, "swap_blocks": {"stacked", "presses"},
-                "cover_blocks": {"lift_order", "out_of_order"}}.get(runs.name, set(details or ()))
+                "cover_blocks": {"lift_order", "out_of_order"},
+                "battery_try": {"out_of_order"},
+                "blocks_ranking_try": {"tests", "verdicts", "out_of_order"}}.get(runs.name, set(details or ()))
         assert set(info["outcome_details"]) == keys and (details is None or info["outcome_details"] == details)
         assert set(np.unique(rec.steps["action"][:, 7])) <= {-1.0, 1.0}  # binary gripper (paper action space)
 
@@ -448,4 +457,101 @@ def test_cover_blocks_does_not_credit_a_wrong_cover_put_back():
     red, green, blue = env.uncover_order()
     assert info["outcome_details"]["lift_order"] == [green, red, blue] and env.uncovered() == {0, 1, 2}
     assert info["stages_done"] == 3 and not info["success"]
+    env.close()
+
+
+def _test_order(env, c):
+    """blocks_ranking_try: press the button (a test) and open the gripper the press closed."""
+    from pipeline.tasks import expert as ex
+
+    yield from ex.press(c, env.button_zone("button")[0])
+    yield from ex.gripper(c, ex.GRIPPER_OPEN)
+
+
+@pytest.mark.slow  # the default tier's budget: its heaviest wrong-behaviour check (~770 steps; 92 s beside trainings)
+def test_blocks_ranking_try_fails_the_swap_of_the_other_count():
+    """The memory-dependent choice gone wrong: the orders tested and swapped as the sequence says up to the last red
+    test, then the swap that follows the other count of tests (seed 3 has two: middle-right again, which undoes the
+    first swap and brings back the order already tested), and a test. Only the steps before the wrong swap count,
+    the lamp shows red, and the choice reads the count the swap implied."""
+    from pipeline.tasks.blocks_ranking_try import ORDERS, PAIRS, swapped
+
+    MAX = len(PAIRS)
+
+    def moves(env, c):
+        tries = env.variant["tries"]
+        for k in range(tries):
+            yield from _test_order(env, c)
+            if k < tries - 1:
+                yield from env._swap(c, k)
+        yield from env._swap(c, MAX - tries)  # PAIRS[0] after two tests, PAIRS[1] after one
+        yield from _test_order(env, c)
+
+    info, env = _scripted("blocks_ranking_try", moves)
+    tries = info["value"]
+    assert tries == env.variant["tries"] == 2  # seed 3: the undo is the wrong swap
+    assert env.order() == swapped(env.sequence()[tries - 1], PAIRS[MAX - tries]) == env.sequence()[0]
+    assert env.order() != ORDERS[env.variant["right_order"]]
+    assert info["outcome_details"] == {"tests": tries, "verdicts": [False] * (tries + 1), "out_of_order": True}
+    assert info["choice"] == MAX + 1 - tries != tries
+    assert info["stages_done"] == 2 * tries - 1 and not info["success"]
+    env.close()
+
+
+def test_blocks_ranking_try_counts_its_stages_only_in_the_instructions_order():
+    """Issue 28's hole, in blocks_ranking_try: both swaps of the sequence made without testing first, then one test.
+    The order is the right one and the lamp shows green, but the instruction says test, then swap: nothing is done."""
+    from pipeline.tasks.blocks_ranking_try import ORDERS
+
+    def moves(env, c):
+        for k in range(env.variant["tries"]):
+            yield from env._swap(c, k)
+        yield from _test_order(env, c)
+
+    info, env = _scripted("blocks_ranking_try", moves)
+    assert env.order() == ORDERS[env.variant["right_order"]]
+    assert info["outcome_details"] == {"tests": 0, "verdicts": [True], "out_of_order": True}
+    assert info["stages_done"] == 0 and not info["success"] and info["choice"] is None
+    env.close()
+
+
+def _batteries_in(env, c):
+    """battery_try: both batteries into the holder, as the expert puts them (the first, always failed, try)."""
+    for slot in range(2):
+        yield from env._insert(c, slot)
+
+
+def test_battery_try_counts_its_turns_only_in_the_instructions_order():
+    """Issue 28's hole, in battery_try: both batteries in, then the right one turned first. Seed 3's right
+    combination is (0, 1), the right battery turned round, so the holder holds it and the dashboard lights green;
+    but the instruction turns the left one first: only the filling counts."""
+    from pipeline.tasks.battery_try import DASH_RIGHT, TRIES
+
+    def moves(env, c):
+        yield from _batteries_in(env, c)
+        yield from env._turn(c, 1)
+
+    info, env = _scripted("battery_try", moves)
+    assert info["value"] == 3 and env.combination() == TRIES[3] == env.right()  # the right combination ...
+    for g in env.geom_ids["dashboard"]:  # ... and the dashboard is green
+        np.testing.assert_allclose(env.sim.model.geom_rgba[g], DASH_RIGHT)
+    assert info["choice"] == info["value"] and info["outcome_details"] == {"out_of_order": True}
+    assert info["stages_done"] == 1 and not info["success"]
+    env.close()
+
+
+@pytest.mark.slow  # the default tier's budget: the heavier of battery_try's two (~720 steps; 79 s beside trainings)
+def test_battery_try_fails_turning_the_same_battery_twice():
+    """The memory-dependent choice gone wrong, as a policy that cannot tell how many tries failed makes it: both
+    in, the left battery turned (a failed try), then the left one again instead of the right. The holder is back at
+    the first combination: the count stops after the first turn, and the choice reads the combination it stopped at."""
+    def moves(env, c):
+        yield from _batteries_in(env, c)
+        yield from env._turn(c, 0)
+        yield from env._turn(c, 0)
+
+    info, env = _scripted("battery_try", moves)
+    assert env.combination() == (0, 0) and info["choice"] == 0 != info["value"]
+    assert info["outcome_details"] == {"out_of_order": True}
+    assert info["stages_done"] == 2 and not info["success"]
     env.close()

@@ -10,6 +10,8 @@ from pipeline.errors import DimwamError
 
 
 def _registry():
+    from pipeline.tasks.battery_try import BatteryTry
+    from pipeline.tasks.blocks_ranking_try import BlocksRankingTry
     from pipeline.tasks.cover_blocks import CoverBlocks
     from pipeline.tasks.observe_and_pick_up import ObserveAndPickUp
     from pipeline.tasks.press_button import PressButton
@@ -19,11 +21,12 @@ def _registry():
     from pipeline.tasks.swap_T import SwapT
 
     return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton,
-                                      SwapT, CoverBlocks)}
+                                      SwapT, CoverBlocks, BatteryTry,
+                                      BlocksRankingTry)}
 
 
 TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button",
-              "swap_T", "cover_blocks")
+              "swap_T", "cover_blocks", "battery_try", "blocks_ranking_try")
 
 
 def resolve_tasks(names) -> list[str]:
