@@ -51,7 +51,7 @@ def collected(tmp_path_factory) -> Path:
     """OUT of `dimwam collect --task all -n 1 --workers 2` with the default cameras and image size.
     Read-only for tests: copy it (`collected_copy`) to change anything."""
     out = tmp_path_factory.mktemp("collected") / "out"
-    proc = run_cli("collect", "--task", "all", "-n", 1, "--out", out, "--workers", 2, timeout=900)
+    proc = run_cli("collect", "--task", "all", "-n", 1, "--out", out, "--workers", 2, timeout=1800)  # 9 tasks on a loaded 2-core machine took > 900 s
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
