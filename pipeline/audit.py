@@ -6,7 +6,9 @@ At the decision step d, a policy with a window of W frames taken every S control
 policy without memory can in principle choose right every time (chance 100%); otherwise its ideal choice
 accuracy is 1/k for a memory variable with k values. A camera that keeps the evidence visible after the
 interval (the paper found the wrist view leaks the initial state through the arm's pose) counts as visible.
-Leaks are declared per task (`MemoryTaskEnv.leaking_cameras`): they cannot be read off the metadata.
+Leaks are declared per task (`MemoryTaskEnv.leaking_cameras`): they cannot be read off the metadata; so is a task
+whose evidence is meant to be inside the window (`MemoryTaskEnv.evidence_in_window`, press_twice), flagged in the
+table as "(by design)": its row is not a memory test.
 """
 from __future__ import annotations
 
@@ -24,9 +26,10 @@ def evidence_visible(info: dict, window: int, stride: int) -> bool:
 
 
 def audit(infos: list[dict], cameras: list[str], window: int, stride: int | dict[str, int],
-          leaks: dict[str, dict] | None = None) -> list[dict]:
+          leaks: dict[str, dict] | None = None, by_design=()) -> list[dict]:
     """One row per task: episodes, fraction with evidence in the window, leaking cameras, chance level.
-    stride: control steps between the window's frames, one for every task or per task name."""
+    stride: control steps between the window's frames, one for every task or per task name; by_design: the tasks
+    whose evidence is inside the window on purpose (their rows say so)."""
     strides = stride if isinstance(stride, dict) else None
     if window < 1 or min(strides.values() if strides else [stride]) < 1:
         raise DimwamError(f"--window and --stride must be >= 1, got {window} and {stride}")
@@ -45,7 +48,8 @@ def audit(infos: list[dict], cameras: list[str], window: int, stride: int | dict
         rows.append({"task": task, "cameras": "+".join(cameras), "window": window, "stride": stride,
                      "episodes": len(eps), "evidence_in_window": inside / len(eps), "leaking_cameras": leak,
                      "visible": "Yes" if visible_frac == 1 else ("No" if visible_frac == 0 else f"{visible_frac:.0%}"),
-                     "chance": chance, "min_gap_steps": gap, "window_steps": window * stride})
+                     "chance": chance, "min_gap_steps": gap, "window_steps": window * stride,
+                     "by_design": task in by_design})
     return rows
 
 
@@ -55,6 +59,7 @@ def audit_markdown(rows: list[dict]) -> str:
     for r in rows:
         chance = "—" if r["chance"] is None else f"{100 * r['chance']:.0f}"
         vis = r["visible"] + (f" (leak: {', '.join(r['leaking_cameras'])})" if r["leaking_cameras"] else "")
+        vis += " (by design: not a memory test)" if r.get("by_design") else ""
         lines.append(f"| {r['task']} | {r['cameras']} | {r['window']} | {r['stride']} | {vis} | {chance} | "
                      f"{r['min_gap_steps']} / {r['window_steps']} |")
     return "\n".join(lines)

@@ -27,9 +27,11 @@ def audit(
     store = open_stores([path], need_latents=False)[0]
     infos = store.infos()
     cams = [c.strip() for c in cameras.split(",") if c.strip()]
-    leaks = {t: task_class(t).leaking_cameras for t in {i["task"] for i in infos}}
+    tasks = {i["task"] for i in infos}
+    leaks = {t: task_class(t).leaking_cameras for t in tasks}
+    by_design = {t for t in tasks if task_class(t).evidence_in_window}  # e.g. press_twice's ceiling effect
     if stride is None:  # the window as the model sees it: one frame every frame_stride x TMC_STRIDE[tmc] steps
         fs = int(store.attrs["frame_stride"])
         stride = {i["task"]: fs * observation.TMC_STRIDE[i["tmc"]] for i in infos}
-    rows = run(infos, cams, window, stride, leaks)
+    rows = run(infos, cams, window, stride, leaks, by_design)
     typer.echo(json.dumps(rows) if as_json else audit_markdown(rows))

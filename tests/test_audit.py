@@ -59,6 +59,19 @@ def test_chance_outside_is_one_over_k_and_inside_is_certainty():
     assert (row["visible"], row["chance"]) == ("Yes", 1.0)
 
 
+def test_a_task_inside_the_window_by_design_is_flagged():
+    """press_twice keeps the paper's ceiling effect (its evidence in the window on purpose): the row says so."""
+    assert task_class("press_twice").evidence_in_window and not task_class("put_back_block").evidence_in_window
+    eps = [info(45, 86, task="press_twice", k=3, seed=s) for s in range(2)] + [info(40, 200)]
+    rows = {r["task"]: r for r in audit(eps, ["head"], 30, 4, by_design={"press_twice"})}
+    assert (rows["press_twice"]["visible"], rows["press_twice"]["chance"], rows["press_twice"]["by_design"]) == \
+        ("Yes", 1.0, True)
+    assert not rows["put_back_block"]["by_design"]
+    table = audit_markdown(list(rows.values())).splitlines()
+    assert "by design: not a memory test" in next(line for line in table if "press_twice" in line)
+    assert "by design" not in next(line for line in table if "put_back_block" in line)
+
+
 def test_partly_visible_mixes_certainty_and_guessing():
     eps = [info(40, 200, seed=0), info(150, 200, seed=1)]  # outside, inside
     (row,) = audit(eps, ["head"], 30, 4)

@@ -8,7 +8,8 @@ task added to the registry is covered without touching this file:
 - replaying the recorded actions open-loop from the seed reproduces success and the final simulator state;
 - the memory evidence ends more than one default local window before the decision point (30 frames x stride 4
   = 120 control steps for M(1) tasks, twice that for M(n) tasks, which the model sees at input stride 2), so
-  every episode tests memory;
+  every episode tests memory (press_twice, the paper's ceiling-effect task, declares the opposite,
+  `evidence_in_window`, and is checked for it);
 - one instruction per task, the same for every value of the memory variable.
 
 The slow tier runs 100 seeds per task (>= 95% success, evidence outside the window in every episode).
@@ -99,6 +100,9 @@ def test_evidence_ends_outside_the_local_window(runs):
         assert decision is not None, f"{runs.name} seed {seed}: no decision step in the metadata"
         assert 0 <= start < end <= decision < info["n_steps"], (start, end, decision, info["n_steps"])
         gap = window_steps(runs.name)
+        if task_class(runs.name).evidence_in_window:  # press_twice: inside on purpose (the paper's ceiling effect)
+            assert decision - end < gap, f"{runs.name} seed {seed}: evidence [{start}, {end}) left the window"
+            continue
         assert decision - end > gap, f"{runs.name} seed {seed}: evidence [{start}, {end}) is within " \
                                      f"{gap} steps of the decision at {decision}"
 
@@ -165,6 +169,9 @@ def test_one_instruction_for_every_variant(runs):
         assert env.instruction == cls.instruction
         assert mem["memory_variable"] == cls.memory_variable
         assert mem["chance"] == pytest.approx(1.0 / cls.n_choices)
+    if len(cls.memory_values()) == 1:  # press_twice: what is remembered is progress (one press made), not a
+        assert values == {repr(cls.memory_values()[0])}  # per-episode value; the seed varies the scene only
+        return
     assert len(values) >= 2, f"{runs.name}: 16 seeds gave only the memory value(s) {values}"
 
 
@@ -186,7 +193,7 @@ def test_instruction_in_episode_info_is_the_same(runs):
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "observe_and_pick_up" else pytest.mark.slow)
-                                  for n in TASK_NAMES])
+                                  for n in TASK_NAMES if not task_class(n).evidence_in_window])
 def test_the_evidence_gap_follows_a_non_default_frame_stride(name):
     """At --frame-stride 8 the model's window spans twice the control steps: the expert must wait out that window
     (its gap comes from the env's own stride, not the default 4), and still succeed within the horizon."""
@@ -213,6 +220,9 @@ def test_expert_100_seeds(name):
         gaps.append(info["decision_step"] - info["evidence"][1])
     env.close()
     assert wins >= 95, f"{name}: expert succeeded on {wins}/100 seeds"
+    if task_class(name).evidence_in_window:  # press_twice: inside in every episode, as designed
+        assert max(gaps) < window_steps(name), f"{name}: largest evidence-to-decision gap {max(gaps)} steps"
+        return
     assert min(gaps) > window_steps(name), f"{name}: smallest evidence-to-decision gap {min(gaps)} steps"
 
 
@@ -555,3 +565,23 @@ def test_battery_try_fails_turning_the_same_battery_twice():
     assert info["outcome_details"] == {"out_of_order": True}
     assert info["stages_done"] == 2 and not info["success"]
     env.close()
+
+
+def test_press_twice_fails_a_third_press_and_an_early_confirm():
+    """press_twice: three red presses then green is the wrong count (choice 3, stage 2 of 3); green after one red
+    press confirms too early (choice 1); neither is a success."""
+    from pipeline.tasks import expert as ex
+
+    def presses(k):
+        def moves(env, c):
+            red, green = env.button_zone("button_red")[0], env.button_zone("button_green")[0]
+            for _ in range(k):
+                yield from ex.press(c, red)
+            yield from ex.press(c, green)
+        return moves
+
+    for k, done in ((3, 2), (1, 1)):
+        info, env = _scripted("press_twice", presses(k))
+        env.close()
+        assert (info["success"], info["choice"], info["stages_done"], info["n_stages"]) == (False, k, done, 3), info
+        assert [e for _, e in info["events"]].count("press:button_red") == k

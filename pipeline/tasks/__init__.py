@@ -15,6 +15,7 @@ def _registry():
     from pipeline.tasks.cover_blocks import CoverBlocks
     from pipeline.tasks.observe_and_pick_up import ObserveAndPickUp
     from pipeline.tasks.press_button import PressButton
+    from pipeline.tasks.press_twice import PressTwice
     from pipeline.tasks.put_back_block import PutBackBlock
     from pipeline.tasks.rearrange_blocks import RearrangeBlocks
     from pipeline.tasks.swap_blocks import SwapBlocks
@@ -22,11 +23,11 @@ def _registry():
 
     return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton,
                                       SwapT, CoverBlocks, BatteryTry,
-                                      BlocksRankingTry)}
+                                      BlocksRankingTry, PressTwice)}
 
 
 TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button",
-              "swap_T", "cover_blocks", "battery_try", "blocks_ranking_try")
+              "swap_T", "cover_blocks", "battery_try", "blocks_ranking_try", "press_twice")
 
 
 def resolve_tasks(names) -> list[str]:

@@ -171,6 +171,9 @@ class MemoryTaskEnv(ManipulationEnv):
     # the expert marks a "decision" event where the memory-dependent choice begins, after the evidence has left
     # the local window: the audit's decision step and the default handover point of `dimwam replay --handover`
     has_decision: bool = True
+    # a task whose evidence is still inside the local window at the decision, on purpose (press_twice: the paper's
+    # ceiling-effect task): `dimwam audit` flags it and the contract tests check inside instead of outside
+    evidence_in_window: bool = False
 
     def __init__(self, config: EnvConfig | None = None, seed: int = 0):
         self.config = config or EnvConfig()
