@@ -85,7 +85,7 @@ def test_expert_succeeds_without_cameras(runs):
         # the task's own verdict details, in the metadata beside success (e.g. why a rollout failed)
         details = {"observe_and_pick_up": {"moved_early": False}}.get(runs.name)
         keys = {"rearrange_blocks": {"presses"}, "swap_blocks": {"stacked", "presses"},
-                "cover_blocks": {"lift_order", "out_of_order"},
+                "cover_blocks": {"lift_order", "out_of_order"}, "find_blue_block": {"lift_order", "out_of_order"},
                 "battery_try": {"out_of_order"},
                 "blocks_ranking_try": {"tests", "verdicts", "out_of_order"}}.get(runs.name, set(details or ()))
         assert set(info["outcome_details"]) == keys and (details is None or info["outcome_details"] == details)
@@ -446,6 +446,23 @@ def test_cover_blocks_counts_its_stages_only_in_the_instructions_order():
     assert info["outcome_details"]["out_of_order"] and info["stages_done"] == 0 and not info["success"]
     env.close()
 
+
+
+def test_find_blue_block_fails_a_wrong_cover_lifted_first():
+    """find_blue_block (cover_blocks' scene, one uncovering): all three covered left to right, then a cover that
+    does not hide blue lifted and put back on its spot. The covering counts (three stages); the choice is that
+    cover, not blue's; no success, and the count ends there (a lift out of the instruction's path)."""
+    def moves(env, c):
+        for slot in range(3):
+            yield from _cover(env, c, slot)
+        yield from _uncover(env, c, (env.variant["blue_slot"] + 1) % 3)
+
+    info, env = _scripted("find_blue_block", moves)
+    wrong = (env.variant["blue_slot"] + 1) % 3
+    assert info["choice"] == wrong != info["value"] == env.variant["blue_slot"]
+    assert info["outcome_details"] == {"lift_order": [wrong], "out_of_order": True}
+    assert info["stages_done"] == 3 and not info["success"]
+    env.close()
 
 @pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
 def test_cover_blocks_does_not_credit_a_wrong_cover_put_back():

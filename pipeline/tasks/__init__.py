@@ -13,6 +13,7 @@ def _registry():
     from pipeline.tasks.battery_try import BatteryTry
     from pipeline.tasks.blocks_ranking_try import BlocksRankingTry
     from pipeline.tasks.cover_blocks import CoverBlocks
+    from pipeline.tasks.find_blue_block import FindBlueBlock
     from pipeline.tasks.observe_and_pick_up import ObserveAndPickUp
     from pipeline.tasks.press_button import PressButton
     from pipeline.tasks.press_twice import PressTwice
@@ -23,11 +24,12 @@ def _registry():
 
     return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton,
                                       SwapT, CoverBlocks, BatteryTry,
-                                      BlocksRankingTry, PressTwice)}
+                                      BlocksRankingTry, FindBlueBlock, PressTwice)}
 
 
 TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button",
-              "swap_T", "cover_blocks", "battery_try", "blocks_ranking_try", "press_twice")
+              "swap_T", "cover_blocks", "battery_try", "blocks_ranking_try", "find_blue_block",
+              "press_twice")
 
 
 def resolve_tasks(names) -> list[str]:
