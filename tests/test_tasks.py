@@ -46,7 +46,9 @@ def _expert(env, seed):
 # tasks whose contract tests below run in the slow tier only (the default tier's ~10 min budget on 2 cores):
 # battery_try's two expert episodes (seeds 1 and 0: two and three turns, ~2,650 steps) and its replay took 325 s
 # beside two trainings (~28 s of CPU); test_collect and a wrong-behaviour check still run it in the default tier
-SLOW_CONTRACT = ("battery_try",)
+# find_blue_block (~620 steps), line_swap and triangle_swap (~1,000 steps each) likewise (session 22): their
+# wrong-behaviour checks below stay in the default tier
+SLOW_CONTRACT = ("battery_try", "find_blue_block", "line_swap", "triangle_swap")
 
 
 @pytest.fixture(scope="module", params=[pytest.param(n, marks=pytest.mark.slow if n in SLOW_CONTRACT else ())
@@ -86,6 +88,8 @@ def test_expert_succeeds_without_cameras(runs):
         details = {"observe_and_pick_up": {"moved_early": False}}.get(runs.name)
         keys = {"rearrange_blocks": {"presses"}, "swap_blocks": {"stacked", "presses"},
                 "cover_blocks": {"lift_order", "out_of_order"}, "find_blue_block": {"lift_order", "out_of_order"},
+                "line_swap": {"stacked", "presses", "out_of_order"},
+                "triangle_swap": {"stacked", "presses", "out_of_order"},
                 "battery_try": {"out_of_order"},
                 "blocks_ranking_try": {"tests", "verdicts", "out_of_order"}}.get(runs.name, set(details or ()))
         assert set(info["outcome_details"]) == keys and (details is None or info["outcome_details"] == details)
@@ -602,3 +606,49 @@ def test_press_twice_fails_a_third_press_and_an_early_confirm():
         env.close()
         assert (info["success"], info["choice"], info["stages_done"], info["n_stages"]) == (False, k, done, 3), info
         assert [e for _, e in info["events"]].count("press:button_red") == k
+
+
+def _swap_moves(env, c, moves):
+    """line_swap / triangle_swap: (block, pad) moves with the expert's primitive and poses."""
+    for k, (block, pad) in enumerate(moves):
+        yield from env._move(c, k, block, pad)
+
+
+def test_line_swap_fails_a_press_after_the_first_swap():
+    """The memory-dependent choice gone wrong: the blocks swapped once (three moves, a legal swapped layout) and
+    the button pressed, as if the swap back were done. Three stages; the choice is the layout at the press (the
+    swapped one, declared the start), not the start layout."""
+    from pipeline.tasks import expert as ex
+    from pipeline.tasks.swap_blocks import LAYOUTS
+
+    def moves(env, c):
+        v = env.variant
+        yield from _swap_moves(env, c, [("red", v["free_pad"]), ("blue", v["red_pad"]), ("red", v["blue_pad"])])
+        yield from ex.press(c, env.button_zone("button")[0])
+
+    info, env = _scripted("line_swap", moves)
+    v = env.variant
+    assert info["choice"] == LAYOUTS.index((v["blue_pad"], v["red_pad"])) != info["value"] == v["layout"]
+    assert info["stages_done"] == 3 and not info["success"] and info["outcome_details"]["presses"] == 1
+    env.close()
+
+
+@pytest.mark.slow  # the default tier's budget (~1,000 steps)
+def test_triangle_swap_counts_its_stages_only_in_the_instructions_order():
+    """Issue 28's hole, in triangle_swap: red to the free pad and straight back to its start (a layout off the
+    instruction's path), then the six moves and the press. The blocks end where a success leaves them, but the
+    count stopped at one stage."""
+    from pipeline.tasks import expert as ex
+
+    def moves(env, c):
+        v = env.variant
+        r, b, f = v["red_pad"], v["blue_pad"], v["free_pad"]
+        yield from _swap_moves(env, c, [("red", f), ("red", r)])
+        yield from _swap_moves(env, c, [("red", f), ("blue", r), ("red", b), ("red", f), ("blue", b), ("red", r)])
+        yield from ex.press(c, env.button_zone("button")[0])
+
+    info, env = _scripted("triangle_swap", moves)
+    v = env.variant
+    assert env.layout() == (v["red_pad"], v["blue_pad"]) and info["choice"] == info["value"]  # a success's end
+    assert info["outcome_details"]["out_of_order"] and info["stages_done"] == 1 and not info["success"]
+    env.close()

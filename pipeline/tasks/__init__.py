@@ -14,6 +14,7 @@ def _registry():
     from pipeline.tasks.blocks_ranking_try import BlocksRankingTry
     from pipeline.tasks.cover_blocks import CoverBlocks
     from pipeline.tasks.find_blue_block import FindBlueBlock
+    from pipeline.tasks.line_swap import LineSwap
     from pipeline.tasks.observe_and_pick_up import ObserveAndPickUp
     from pipeline.tasks.press_button import PressButton
     from pipeline.tasks.press_twice import PressTwice
@@ -21,15 +22,17 @@ def _registry():
     from pipeline.tasks.rearrange_blocks import RearrangeBlocks
     from pipeline.tasks.swap_blocks import SwapBlocks
     from pipeline.tasks.swap_T import SwapT
+    from pipeline.tasks.triangle_swap import TriangleSwap
 
     return {cls.name: cls for cls in (PutBackBlock, SwapBlocks, RearrangeBlocks, ObserveAndPickUp, PressButton,
                                       SwapT, CoverBlocks, BatteryTry,
-                                      BlocksRankingTry, FindBlueBlock, PressTwice)}
+                                      BlocksRankingTry, FindBlueBlock, LineSwap, TriangleSwap,
+                                      PressTwice)}
 
 
 TASK_NAMES = ("put_back_block", "swap_blocks", "rearrange_blocks", "observe_and_pick_up", "press_button",
               "swap_T", "cover_blocks", "battery_try", "blocks_ranking_try", "find_blue_block",
-              "press_twice")
+              "line_swap", "triangle_swap", "press_twice")
 
 
 def resolve_tasks(names) -> list[str]:

@@ -47,9 +47,10 @@ class SwapBlocks(MemoryTaskEnv):
     # The start layout has 6 values, but at the decision the scene leaves only two of them possible (one move
     # done or three): the chance of a memoryless policy is 1/2.
     n_choices = 2
+    pads = PADS  # the pads' table xy (line_swap and triangle_swap lay them out in a line and a triangle)
 
     def build_scene(self):
-        for i, xy in enumerate(PADS):
+        for i, xy in enumerate(self.pads):
             self.add_fixture(f"pad{i}", xy, (0.04, 0.04, 0.002), (0.45, 0.5, 0.6, 1))
         self.add_fixture("button", BUTTON, (0.025, 0.025, 0.012), (0.8, 0.1, 0.1, 1))
         self.add_block("red", HALF, RED)
@@ -67,15 +68,15 @@ class SwapBlocks(MemoryTaskEnv):
 
     def place_variant(self):
         v = self.variant
-        self.set_block_pose("red", np.array(PADS[v["red_pad"]]) + v["jitter"][:2], v["yaw"][0])
-        self.set_block_pose("blue", np.array(PADS[v["blue_pad"]]) + v["jitter"][2:], v["yaw"][1])
+        self.set_block_pose("red", np.array(self.pads[v["red_pad"]]) + v["jitter"][:2], v["yaw"][0])
+        self.set_block_pose("blue", np.array(self.pads[v["blue_pad"]]) + v["jitter"][2:], v["yaw"][1])
         self.stacked = False
         self.press_layout = None  # the layout when the button was first pressed
         self.first_mover = None  # the block moved first (onto the free pad)
         self.last_move_over = None  # the step the arm arrived over the first mover again (evidence end)
 
     def pad_of(self, block) -> int | None:
-        for i in range(len(PADS)):
+        for i in range(len(self.pads)):
             if self.block_on(block, f"pad{i}"):
                 return i
         return None
@@ -150,7 +151,8 @@ class SwapBlocks(MemoryTaskEnv):
         """Move k (0-2): `block` onto `pad`, at the pose drawn for this move."""
         v = self.variant
         yield from ex.pick(c, self.body_pos(block)[:2], HALF, ex.block_yaw(self.body_quat_xyzw(block)))
-        yield from ex.place(c, np.array(PADS[pad]) + v["place_jitter"][k], HALF, surface=0.004, yaw=v["place_yaw"][k])
+        yield from ex.place(c, np.array(self.pads[pad]) + v["place_jitter"][k], HALF, surface=0.004,
+                            yaw=v["place_yaw"][k])
 
     def expert(self):
         v = self.variant
