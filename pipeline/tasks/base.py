@@ -21,7 +21,7 @@ expert from privileged state. Everything else lives here, once:
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -399,8 +399,10 @@ class MemoryTaskEnv(ManipulationEnv):
             self.sim.model.geom_rgba[g] = rgba
 
     def move_fixture(self, name, xyz):
-        """Move a joint-less body (e.g. raise a screen, hide a cue) by editing its model position."""
+        """Move a joint-less body (e.g. raise a screen, hide a cue) by editing its model position; the fixture's
+        table xy follows, so that `button_zone` and `block_over` see it where it now is."""
         self.sim.model.body_pos[self.body_id[name]] = xyz
+        self.fixtures[name] = replace(self.fixtures[name], pos=(float(xyz[0]), float(xyz[1])))
 
     def block_over(self, block, fixture, tol=None) -> bool:
         """Whether `block` is over `fixture` (xy inside it, at any height, held or not)."""

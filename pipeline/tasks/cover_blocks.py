@@ -126,10 +126,10 @@ class CoverBlocks(MemoryTaskEnv):
 
     def path(self) -> list[frozenset]:
         """The states the instruction passes through: none, left, left and middle, all three covered, then one
-        fewer each time in the order red, green, blue."""
+        fewer each time in `uncover_order` (red, green, blue; find_blue_block: blue's only)."""
         n, order = len(SLOTS), self.uncover_order()
         return ([frozenset(range(k)) for k in range(n + 1)]
-                + [frozenset(range(n)) - frozenset(order[:k]) for k in range(1, n + 1)])
+                + [frozenset(range(n)) - frozenset(order[:k]) for k in range(1, len(order) + 1)])
 
     def update_stage(self):
         n = len(SLOTS)
@@ -162,9 +162,9 @@ class CoverBlocks(MemoryTaskEnv):
         return ORDERS.index(tuple(colours))
 
     def outcome(self):
-        n = 2 * len(SLOTS)
+        n = len(self.stage_names)
         choice = self.choice_order()
-        success = self.stage == n and choice == self.variant["colour_order"]
+        success = self.stage == n and choice == self.memory_value()
         return Outcome(success=success, stages_done=self.stage, n_stages=n, choice=choice,
                        extra={"lift_order": list(self.lift_order), "out_of_order": self.out_of_order})
 

@@ -19,7 +19,6 @@ ours (docs/design.md, "Tasks"). One implementation: this is `CoverBlocks` with i
 """
 from __future__ import annotations
 
-from pipeline.tasks.base import Outcome
 from pipeline.tasks.cover_blocks import COLOUR_NAMES, SLOTS, CoverBlocks
 
 BLUE = COLOUR_NAMES.index("blue")
@@ -47,15 +46,6 @@ class FindBlueBlock(CoverBlocks):
     def uncover_order(self) -> list[int]:
         return [self.variant["blue_slot"]]
 
-    def path(self) -> list[frozenset]:
-        """none, left, left and middle, all three covered, all but blue's."""
-        n = len(SLOTS)
-        return [frozenset(range(k)) for k in range(n + 1)] + [frozenset(range(n)) - {self.variant["blue_slot"]}]
-
-    def outcome(self):
-        choice = self.lift_order[0] if self.lift_order else None
-        n = len(self.stage_names)
-        success = self.stage == n and choice == self.variant["blue_slot"]
-        return Outcome(success=success, stages_done=self.stage, n_stages=n, choice=choice,
-                       extra={"lift_order": list(self.lift_order), "out_of_order": self.out_of_order})
-
+    def choice_order(self) -> int | None:
+        """The slot of the first cover lifted once all three were covered (None before)."""
+        return self.lift_order[0] if self.lift_order else None

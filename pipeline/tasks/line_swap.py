@@ -116,10 +116,5 @@ class LineSwap(SwapBlocks):
                 yield from ex.hold(c, PAUSE)
         # the decision (press, or swap back) must come after the evidence has left the local window: the swap back
         # takes longer than that, so the usual pause is enough (the hold would only stretch it if it were not)
-        yield from ex.hold(c, max(PAUSE, self.min_gap_steps() - (self.step_count - self.swap_back_lift)))
-        self.events.append((self.step_count, "decision"))
-        top, _ = self.button_zone("button")
-        yield from ex.press(c, top)
-        yield from ex.gripper(c, ex.GRIPPER_OPEN)
-        yield from ex.home(c, self)
+        yield from self._decide_and_press(c, self.swap_back_lift)
 

@@ -13,13 +13,15 @@ shows the task's evidence as visible (chance 100%), and the contract tests check
 not a memory test: a memory-free policy can in principle do it every time.
 
 The paper gives the name and the stage count only; the scene (two fixed buttons whose sides swap with the seed)
-is ours (docs/design.md, "Tasks")."""
+is ours (docs/design.md, "Tasks"). One implementation: press_button's counting and verdict with the count fixed
+at two, no lamps (nothing is shown: the count is in the instruction)."""
 from __future__ import annotations
 
 import dataclasses
 
 from pipeline.tasks import expert as ex
-from pipeline.tasks.base import TABLE_TOP_Z, MemoryTaskEnv, Outcome
+from pipeline.tasks.base import TABLE_TOP_Z
+from pipeline.tasks.press_button import PressButton
 
 BUTTONS = ((0.02, -0.12), (0.02, 0.12))  # the red button on one side, the green on the other (the seed's `side`)
 JITTER = 0.02  # m, both buttons' shared shift along x
@@ -27,7 +29,7 @@ PRESSES = 2  # red presses the instruction asks for
 SETTLE_STEPS = 17  # the expert's wait before its first press (see the module docstring: the ~85% coverage)
 
 
-class PressTwice(MemoryTaskEnv):
+class PressTwice(PressButton):
     name = "press_twice"
     instruction = "Press the red button twice, then press the green button."
     tmc = "M(1)"  # one key event to keep: the first press
@@ -42,7 +44,10 @@ class PressTwice(MemoryTaskEnv):
         self.add_fixture("button_green", BUTTONS[1], (0.025, 0.025, 0.012), (0.1, 0.7, 0.2, 1))
 
     def sample_variant(self, rng):
-        return {"presses": PRESSES, "side": int(rng.integers(2)), "dx": float(rng.uniform(-JITTER, JITTER))}
+        return {"count": PRESSES, "side": int(rng.integers(2)), "dx": float(rng.uniform(-JITTER, JITTER))}
+
+    def memory_value(self):
+        return self.variant["count"]  # memory_variable "presses": the presses to make, always two
 
     @classmethod
     def memory_values(cls):
@@ -52,28 +57,14 @@ class PressTwice(MemoryTaskEnv):
         v = self.variant
         red, green = BUTTONS if v["side"] == 0 else BUTTONS[::-1]
         for name, (x, y) in (("button_red", red), ("button_green", green)):
-            f = self.fixtures[name] = dataclasses.replace(self.fixtures[name], pos=(x + v["dx"], y))  # button_zone
-            self.move_fixture(name, (*f.pos, TABLE_TOP_Z + f.half[2]))
+            self.move_fixture(name, (x + v["dx"], y, TABLE_TOP_Z + self.fixtures[name].half[2]))
 
-    def _counts(self):
-        confirm = self.presses("button_green")
-        first = confirm[0] if confirm else None
-        red = [t for t in self.presses("button_red") if first is None or t < first]
-        return len(red), first
-
-    def update_stage(self):
-        n, confirm = self._counts()
-        if n > PRESSES:
-            self.stage = min(self.stage, PRESSES)  # a third press: the confirm stage can no longer be completed
-            return
-        self.stage = n + (1 if confirm is not None and n == PRESSES else 0)
+    def on_step(self):
+        """No lamps to turn off (press_button's cue)."""
 
     def outcome(self):
-        n, confirm = self._counts()
-        success = confirm is not None and n == PRESSES and len(self.presses("button_red")) == n
-        done = min(n, PRESSES) + (1 if success else 0)
-        return Outcome(success=success, stages_done=done, n_stages=PRESSES + 1,
-                       choice=min(n, self.n_choices) if confirm is not None else None)
+        out = super().outcome()  # press_button's verdict at count 2; its choice clipped to the n_choices values
+        return dataclasses.replace(out, choice=None if out.choice is None else min(out.choice, self.n_choices))
 
     def evidence_end(self):
         red = self.presses("button_red")

@@ -167,7 +167,12 @@ class SwapBlocks(MemoryTaskEnv):
         # The decision must come after the evidence has left the local window (docs/design.md, "Tasks"): the pause
         # is long enough for that (the hold would only stretch it if a move were unusually quick; not seen in
         # 100 seeds).
-        yield from ex.hold(c, max(PAUSE, self.min_gap_steps() - (self.step_count - self.last_move_over)))
+        yield from self._decide_and_press(c, self.last_move_over)
+
+    def _decide_and_press(self, c, evidence_end: int):
+        """The last pause (at least PAUSE, longer if the evidence that ended at `evidence_end` were still in the
+        window), the decision, the press, home."""
+        yield from ex.hold(c, max(PAUSE, self.min_gap_steps() - (self.step_count - evidence_end)))
         self.events.append((self.step_count, "decision"))
         top, _ = self.button_zone("button")
         yield from ex.press(c, top)
