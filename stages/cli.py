@@ -40,9 +40,14 @@ def _quiet_abandoned_reads() -> None:
     """After a failed zarr read (a junk chunk), zarr leaves the read's sibling chunk tasks pending; when the
     interpreter exits, asyncio logs "Task was destroyed but it is pending!" and the never-started coroutines
     warn "coroutine 'concurrent_map.<locals>.run' was never awaited" (timing-dependent: seen about once in
-    ten loaded runs). Both would land below the one-line error; nothing is left to clean up, so silence them."""
+    ten loaded runs). A third form: a pending coroutine finalized after zarr's loop closed reports "Exception
+    ignored in: <coroutine ...> RuntimeError: Event loop is closed" through sys.unraisablehook (CI, stop 35).
+    All would land below the one-line error; nothing is left to clean up, so silence them: once the error is
+    printed, nothing the interpreter's teardown reports is the user's to act on."""
     import logging
     import warnings
+
+    sys.unraisablehook = lambda unraisable: None
 
     logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
