@@ -243,6 +243,22 @@ def test_info_on_a_store_with_a_junk_chunk(cli, user_error, collected_copy, arra
     user_error(cli("info", collected_copy), "damaged", "dimwam collect")
 
 
+def test_error_exit_silences_teardown_reports():
+    """After the one-line error, what the interpreter's teardown reports (here an object whose finalizer raises,
+    as zarr's pending coroutines do once its loop has closed: CI stop 35) stays off stderr."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom stages.cli import _quiet_abandoned_reads\n"
+            "class Pending:\n    def __del__(self):\n        raise RuntimeError('Event loop is closed')\n"
+            "keep = Pending()\n{quiet}sys.exit(2)\n")
+    loud = subprocess.run([sys.executable, "-c", code.format(quiet="")], capture_output=True, text=True)
+    assert "Event loop is closed" in loud.stderr  # the report the hook exists to silence does happen
+    quiet = subprocess.run([sys.executable, "-c", code.format(quiet="_quiet_abandoned_reads()\n")],
+                           capture_output=True, text=True)
+    assert quiet.returncode == 2 and quiet.stderr == "", quiet.stderr
+
+
 def test_info_on_a_store_missing_its_commit_chunk(cli, user_error, collected_copy):
     """The commit record's chunk is gone (e.g. a copy interrupted): no episode can be read, so `info` refuses the
     store in one line naming the chunk (it used to read the fill value -1 as the record; issue 27)."""
