@@ -17,7 +17,8 @@ from conftest import ROOT
 # their sibling reach.py by its module name, as a script does
 sys.path.insert(0, str(ROOT / "diagnostics"))
 
-import choice  # noqa: E402  (diagnostics/choice.py)
+import after_handover  # noqa: E402  (diagnostics/after_handover.py)
+import choice  # noqa: E402
 import decision_choice  # noqa: E402
 import hold_drift  # noqa: E402
 import reach  # noqa: E402
@@ -56,6 +57,26 @@ def test_reach_measures_a_demonstration(collected):
     assert eef.shape == block.shape and eef.shape[1] == 3 and act.shape[1] == 8
     m = reach.measures(eef, block, act)
     assert m["min_dist"] < 0.04 and m["lift"] >= 0.05 and m["close_step"] > 0
+
+
+def test_after_handover_reads_the_experts_press_and_its_first_move(collected):
+    """diagnostics/after_handover.py on a swap_blocks demonstration: from its decision on, the expert goes to the
+    button and presses past the threshold; from step 0 its first act is moving a block. A bag without a handover
+    is skipped."""
+    from pipeline.tasks import make_task
+
+    bag = _bag(collected, "swap_blocks")
+    meta = BagReader(bag).metadata
+    env = make_task("swap_blocks")
+    try:
+        zones = after_handover.buttons(env, meta["seed"])
+        assert list(zones) == ["button"]
+        at_decision = after_handover.first_act(bag, meta["decision_step"], zones)
+        assert at_decision["first"] == "button" and at_decision["pressed"] and at_decision["margin"] < -0.005
+        assert after_handover.first_act(bag, 0, zones)["first"] == "block"
+        assert after_handover.first_move(bag, {"swap_blocks": env}) is None
+    finally:
+        env.close()
 
 
 def _decision_episode(value: int, J: int = 4, frames: int = 12, decision: int = 16):
