@@ -23,7 +23,9 @@
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
 # The datasets are collected and encoded beforehand (the others with --encoder data/pbb/encoder, so that all
-# tasks share one latent space; commands in docs/results.md).
+# tasks share one latent space; commands in docs/results.md), balanced over the memory values (`--balance`): at
+# the default recipe 50 demonstrations of put_back_block and 120 of swap_blocks (docs/results.md, "The motor
+# table"); the other tasks' counts are not measured at this recipe yet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-50}; CKPT=${CKPT:-data/ckpt}; OUT=${OUT:-data/eval/suite}; WORKERS=${WORKERS:-2}
