@@ -46,17 +46,18 @@ def first_move(bag: Path, envs: dict) -> dict | None:
         return None
     if meta["task"] not in envs:
         envs[meta["task"]] = make_task(meta["task"])
-    zones = buttons(envs[meta["task"]], meta["seed"])
-    return first_act(bag, steps[0], zones) if zones else None
+    env = envs[meta["task"]]
+    zones = buttons(env, meta["seed"])
+    return first_act(bag, steps[0], zones, tuple(env.blocks), meta) if zones else None
 
 
-def first_act(bag: Path, h: int, zones: dict) -> dict:
-    """From control step `h` of a bag on: {first: button | block | neither, pressed, margin (m), seed}."""
+def first_act(bag: Path, h: int, zones: dict, blocks: tuple[str, ...], meta: dict | None = None) -> dict:
+    """From control step `h` of a bag on: {first: button | block | neither, pressed, margin (m), seed}. `blocks`:
+    the task's blocks (their /tf child frames, `env.blocks`); `meta`: the bag's metadata, if already read."""
     from pipeline.bag import BagReader
     from pipeline.tasks.base import PRESS_DEPTH, RELEASE_HEIGHT
 
-    meta = BagReader(bag).metadata
-    blocks = _block_frames(bag)
+    meta = BagReader(bag).metadata if meta is None else meta
     p, _ = poses(bag, ("eef",) + blocks)
     eef = p["eef"][h:]
     moved = np.full(len(eef), False)
@@ -74,15 +75,6 @@ def first_act(bag: Path, h: int, zones: dict) -> dict:
              "button" if at_block is None or (at_button is not None and at_button < at_block) else "block")
     pressed = any(e.startswith("press:") and t >= h for t, e in meta["events"])
     return {"first": first, "pressed": pressed, "margin": lowest, "seed": meta["seed"]}
-
-
-def _block_frames(bag: Path) -> tuple[str, ...]:
-    """The /tf child frames other than the hand (the task's blocks), from the bag's first /tf message."""
-    from pipeline.bag import BagReader
-
-    for _, _, msg in BagReader(bag).messages(["/tf"]):
-        return tuple(tr.child_frame_id for tr in msg.transforms if tr.child_frame_id != "eef")
-    return ()
 
 
 def main():

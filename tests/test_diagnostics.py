@@ -71,9 +71,9 @@ def test_after_handover_reads_the_experts_press_and_its_first_move(collected):
     try:
         zones = after_handover.buttons(env, meta["seed"])
         assert list(zones) == ["button"]
-        at_decision = after_handover.first_act(bag, meta["decision_step"], zones)
+        at_decision = after_handover.first_act(bag, meta["decision_step"], zones, tuple(env.blocks))
         assert at_decision["first"] == "button" and at_decision["pressed"] and at_decision["margin"] < -0.005
-        assert after_handover.first_act(bag, 0, zones)["first"] == "block"
+        assert after_handover.first_act(bag, 0, zones, tuple(env.blocks))["first"] == "block"
         assert after_handover.first_move(bag, {"swap_blocks": env}) is None
     finally:
         env.close()
