@@ -5,7 +5,8 @@
 #
 # For each task: DiM-WAM 8x12 and the no-memory baseline (LingBot-VA) trained on the same dataset with the same
 # preset (one core each, JOBS at once), then EPISODES closed-loop rollouts of each on the same held-out seeds into
-# one OUT, whose results.md is the suite table. Every stage resumes: rerun the same command after an interruption
+# one OUT, whose results.md is the suite table, and as many handover rollouts (the expert drives up to the
+# decision, the policy watches, then acts: issue 23) into HANDOVER_OUT, whose results.md is the handover table. Every stage resumes: rerun the same command after an interruption
 # and finished work is kept (trainings continue from their last checkpoint, replay skips the rollouts it has).
 # Settings through the environment (defaults in brackets):
 #   EPISODES [50]   rollouts per task and model      CKPT [data/ckpt]   checkpoints: CKPT/TASK/<model>
@@ -22,6 +23,8 @@
 #   WORKERS [2]     rollout processes                LOGS [data/logs] (appended to)   PRESET [default]
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
+#   HANDOVER [decision]   the handover point of the second replay (`dimwam replay --handover`); empty: none
+#   HANDOVER_OUT [OUT-handover]   its evaluation dir (handover and full runs are never mixed in one table)
 # The datasets are collected and encoded beforehand (the others with --encoder data/pbb/encoder, so that all
 # tasks share one latent space; commands in docs/results.md), balanced over the memory values (`--balance`): at
 # the default recipe 50 demonstrations of put_back_block and 120 of swap_blocks (docs/results.md, "The motor
@@ -31,6 +34,7 @@ cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-50}; CKPT=${CKPT:-data/ckpt}; OUT=${OUT:-data/eval/suite}; WORKERS=${WORKERS:-2}
 LOGS=${LOGS:-data/logs}; DATA=${DATA:-data}; SET=${SET:-}; REPLAY_ARGS=${REPLAY_ARGS:-}; PRESET=${PRESET:-default}
 MODELS=${MODELS:-lingbot-va dimwam}; JOBS=${JOBS:-2}
+HANDOVER=${HANDOVER-decision}; HANDOVER_OUT=${HANDOVER_OUT:-$OUT-handover}
 tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(put_back_block swap_blocks rearrange_blocks observe_and_pick_up press_button)
 sets=(); for s in $SET; do sets+=(--set "$s"); done
 model_args() {  # the `dimwam train` options that make each model: the preset's own memory, or one of its variants
@@ -48,13 +52,18 @@ mkdir -p "$LOGS"
 # since they write one OUT.
 declare -A task_of=() left=() ckpts=()
 running=() replays=() failed=()
-replay() {  # task: the rollouts of the task's models, in the background, one replay at a time
+replay() {  # task: the rollouts of the task's models, full then handover, in the background, one replay at a time
   (
     flock 9
     echo "== $1: replay $(date -u +%FT%TZ)"
     # shellcheck disable=SC2086
     OMP_NUM_THREADS=1 dimwam replay ${ckpts[$1]} --task "$1" --episodes "$EPISODES" --workers "$WORKERS" \
       --out "$OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_replay_$1.log"
+    [ -n "$HANDOVER" ] || exit 0
+    echo "== $1: handover replay ($HANDOVER) $(date -u +%FT%TZ)"
+    # shellcheck disable=SC2086
+    OMP_NUM_THREADS=1 dimwam replay ${ckpts[$1]} --task "$1" --episodes "$EPISODES" --workers "$WORKERS" \
+      --handover "$HANDOVER" --out "$HANDOVER_OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_handover_$1.log"
   ) 9> "$LOGS/.suite_replay.lock" &
   replays+=($!)
 }
@@ -91,4 +100,4 @@ while [ "${#running[@]}" -gt 0 ]; do reap; done
 rc=0; for p in "${replays[@]}"; do wait "$p" || rc=$?; done
 [ ${#failed[@]} -eq 0 ] || { echo "docs/suite.sh: no rollouts for ${failed[*]}: a training failed" >&2; exit 1; }
 [ "$rc" -eq 0 ] || { echo "docs/suite.sh: a replay failed (exit $rc), see $LOGS/suite_replay_*.log" >&2; exit "$rc"; }
-echo "== done $(date -u +%FT%TZ): $OUT/results.md"
+echo "== done $(date -u +%FT%TZ): $OUT/results.md${HANDOVER:+, $HANDOVER_OUT/results.md}"

@@ -577,12 +577,16 @@ def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     assert all(f" {m} " in table.splitlines()[2] for m in models), table
     logged = (tmp_path / "eval" / "rollouts.jsonl").read_text()
     assert sorted(json.loads(x)["model"] for x in logged.splitlines()) == sorted(models)
+    handed = (tmp_path / "eval-handover" / "rollouts.jsonl").read_text()  # HANDOVER_OUT's default, beside OUT
+    assert sorted((json.loads(x)["model"], json.loads(x)["handover"]) for x in handed.splitlines()) == \
+        sorted((m, "decision") for m in models)
     log = tmp_path / "logs" / f"suite_train_{TASK}_lingbot-va.log"
     with log.open("a") as f:
         f.write("train:  50%|#####     | 1/2 [00:01<00:01]")  # as a killed training leaves its last bar line
     again = _suite(run, tmp_path, MODELS=" ".join(models))
     assert again.returncode == 0, again.stderr[-3000:]
     assert (tmp_path / "eval" / "rollouts.jsonl").read_text() == logged
+    assert (tmp_path / "eval-handover" / "rollouts.jsonl").read_text() == handed
     log = log.read_text()
     assert log.count("== ") == 2 and "--preset debug/lingbot-va" in log  # a rerun appends to the logs, the first run's kept
     assert [x[:3] for x in log.splitlines() if "== " in x] == ["== "] * 2  # each header on a line of its own
@@ -596,17 +600,18 @@ def test_suite_script_refuses_an_unknown_model(run, tmp_path):
 
 def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     """The pool of JOBS trainings spans the tasks: the next task's training starts when a core frees up, not when
-    the slower training of the task before ends; each task's replay starts once its own trainings are done, one
-    replay at a time. A failed training skips only its task's replay and fails the run. A stand-in `dimwam`
+    the slower training of the task before ends; each task's replay starts once its own trainings are done, then
+    its handover replay (none with HANDOVER empty), one replay at a time. A failed training skips only its task's replay and fails the run. A stand-in `dimwam`
     (train sleeps by model, replay sleeps) logs when each command starts and ends."""
     bin_ = tmp_path / "bin"
     bin_.mkdir()
     (bin_ / "dimwam").write_text(
         '#!/bin/bash\nnow() { python3 -c "import time; print(time.monotonic())"; }\n'
         'name=$1:$(basename "$(dirname "$4")")/$(basename "$4")\n'
-        'if [ "$1" = replay ]; then while [ "$1" != --task ]; do shift; done; name=replay:$2; fi\n'
+        'if [ "$1" = replay ]; then kind=replay; case " $* " in *" --handover "*) kind=handover ;; esac\n'
+        '  while [ "$1" != --task ]; do shift; done; name=$kind:$2; fi\n'
         'echo "$name start $(now)" >> "$EVENTS"\n'
-        'case $name in *lingbot-va) sleep 0.5 ;; train:*) sleep 2 ;; replay:*) sleep 1 ;; esac\n'
+        'case $name in *lingbot-va) sleep 0.5 ;; train:*) sleep 2 ;; replay:*|handover:*) sleep 1 ;; esac\n'
         'echo "$name end $(now)" >> "$EVENTS"\n'
         '[ -n "$FAIL" ] && [ "$name" = "train:$FAIL" ] && exit 5\nexit 0\n')
     (bin_ / "dimwam").chmod(0o755)
@@ -629,11 +634,14 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     assert t["train:" + b + "/lingbot-va", "start"] < t["train:" + a + "/dimwam", "end"]  # no barrier between tasks
     assert t["replay:" + a, "start"] >= t["train:" + a + "/dimwam", "end"]  # a task's rollouts after its trainings
     assert t["replay:" + a, "start"] < t["train:" + b + "/dimwam", "end"]  # ... beside the next task's training
-    first, second = sorted((t["replay:" + x, "start"], t["replay:" + x, "end"]) for x in (a, b))
-    assert first[1] <= second[0]  # one replay at a time
+    spans = sorted((t[k + x, "start"], t[k + x, "end"]) for x in (a, b) for k in ("replay:", "handover:"))
+    assert all(one[1] <= two[0] for one, two in zip(spans, spans[1:]))  # one replay at a time
+    assert all(t["handover:" + x, "start"] >= t["replay:" + x, "end"] for x in (a, b))  # a task's handover after its full
+    proc, t = suite(a, HANDOVER="")
+    assert proc.returncode == 0 and ("replay:" + a, "end") in t and ("handover:" + a, "start") not in t, proc.stderr
     proc, t = suite(a, b, FAIL=f"{a}/dimwam")
     assert proc.returncode == 1 and f"a training of {a} failed (exit 5)" in proc.stderr
-    assert ("replay:" + b, "end") in t and ("replay:" + a, "start") not in t
+    assert ("handover:" + b, "end") in t and ("replay:" + a, "start") not in t and ("handover:" + a, "start") not in t
 
 
 @pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
