@@ -271,7 +271,7 @@ def _same_rollout(a: dict, b: dict) -> bool:
 
 
 def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: list[str] | None = None,
-               handover: str | None = None, filter_handover: bool = False) -> list[dict]:
+               handover: str | None = None, filter_handover: bool = False, pool: bool = False) -> list[dict]:
     """The rollouts of several replay runs (output dirs or their rollouts.jsonl) as one run in `out`:
     OUT/rollouts.jsonl, then the tables (`pipeline.results.write_results`). Runs of different tasks, seeds or
     machines merge into one suite table; a rollout (model, task, seed) in two sources must be the same record
@@ -280,7 +280,9 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
     by_source: each model is named after its run ("dimwam@RUN", `source_label`), so that runs of the same models
     trained again (another training seed or dataset) sit side by side instead of being refused. tasks: keep only
     these tasks' rollouts; filter_handover: only those whose handover point is `handover` (None: full-task). An OUT that already holds rollouts is rewritten only if every one of them is among the
-    merged records (a rerun of the same merge, or OUT named among the sources), so nothing in it is lost."""
+    merged records (a rerun of the same merge, or OUT named among the sources), so nothing in it is lost.
+    pool: the tables also pool each model's runs (models named MODEL@RUN, by by_source now or by an earlier
+    merge; `pipeline.results.pool_runs`)."""
     from pipeline.results import write_results
 
     paths = [Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src) for src in sources]
@@ -313,6 +315,9 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         what += f" with handover {handover or 'none'}" if filter_handover else ""
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
+    if pool and not any("@" in rec["model"] for rec in records):
+        raise DimwamError("--pool pools the runs of a model, named MODEL@RUN, and these rollouts name none; give "
+                          "--by-source too (each source one run), or sources merged with it")
     if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged
         kept = [r for r in read_rollouts(target) if rollout_key(r) not in merged
                 or not _same_rollout(merged[rollout_key(r)][0], r)]
@@ -325,7 +330,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         tmp = target.with_name(ROLLOUTS + ".tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
         tmp.replace(target)
-        write_results(target.parent, outcome_rows(records))
+        write_results(target.parent, outcome_rows(records), pool=pool)
     return records
 
 

@@ -152,6 +152,51 @@ def handover_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def pool_runs(outcomes: list[dict]) -> list[dict]:
+    """Rows per (model, task, handover point) over all runs of a model: the outcomes of models named MODEL@RUN
+    (`dimwam results --by-source`) pooled under MODEL. Each row also says its runs ("runs": RUN names, in order
+    met) and each run's rates ("run_sr", "run_choice"), the spread between trainings that the pooled interval,
+    which treats every rollout as one sample, leaves out. Models named without a run are left out."""
+    runs = defaultdict(dict)  # (model, task, handover) -> {run: outcomes}
+    for o in outcomes:
+        if "@" in o["model"]:
+            model, run = o["model"].rsplit("@", 1)
+            runs[(model, o["task"], o.get("handover"))].setdefault(run, []).append(o)
+    rows = []
+    for (model, task, handover), by_run in runs.items():
+        [row] = summarize([{**o, "model": model} for eps in by_run.values() for o in eps])
+        per_run = {run: summarize(eps)[0] for run, eps in by_run.items()}
+        row.update(runs=list(per_run), run_sr=[r["sr"] for r in per_run.values()])
+        if "choice_acc" in row:
+            row["run_choice"] = [r["choice_acc"] for r in per_run.values()]
+        rows.append(row)
+    return rows
+
+
+def pooled_table(rows: list[dict]) -> str:
+    """Per model (over its runs), task and handover point: the pooled rates with their Wilson intervals beside
+    each run's rate, so that the spread between trainings reads next to the pooled cell."""
+    lines = ["| Model | Task | runs | n | SR % [95% CI] | SR per run % | Choice acc. % [95% CI] | choice per run % | "
+             "Chance % | SSR % |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        acc = f"{_pct(r['choice_acc'])} [{_pct(r['choice_lo'])}, {_pct(r['choice_hi'])}]" if "choice_acc" in r else "—"
+        lines.append(f"| {series(r)} | {r['task']} | {len(r['runs'])} | {r['n']} | {_pct(r['sr'])} [{_pct(r['sr_lo'])}, "
+                     f"{_pct(r['sr_hi'])}] | {' · '.join(map(_pct, r['run_sr']))} | {acc} | "
+                     f"{' · '.join(map(_pct, r.get('run_choice', ()))) or '—'} | {_pct(r.get('chance'))} | "
+                     f"{_pct(r['ssr'])} |")
+    return "\n".join(lines)
+
+
+def _pooled_sections(rows: list[dict]) -> str:
+    full = [r for r in rows if r["handover"] is None]
+    runs = sorted({run for r in rows for run in r["runs"]})
+    return ("## Pooled over runs: each model's trainings together\n\n"
+            f"Runs: {', '.join(runs)}. A pooled cell holds the rollouts of every run of the model (n = runs x "
+            "rollouts); its Wilson interval treats them as one sample and so leaves out the spread between "
+            "trainings, which the per-run columns show (and the tables below, one column per run).\n\n"
+            + (success_table(full) + "\n\n" if full else "") + pooled_table(rows) + "\n")
+
+
 def _full_sections(rows: list[dict]) -> str:
     n = max(r["n"] for r in rows)
     return ("## Full-task success rate (%), 95% Wilson interval\n\n" + success_table(rows)
@@ -172,21 +217,26 @@ def _handover_sections(rows: list[dict]) -> str:
                if any("choices_by_value" in r for r in rows) else ""))
 
 
-def write_results(out: Path, outcomes: list[dict]) -> list[dict]:
+def write_results(out: Path, outcomes: list[dict], pool: bool = False) -> list[dict]:
     """results.json (raw outcomes), results.csv (rows) and results.md (tables) in `out`: the full-task rollouts'
-    tables, then the handover runs' apart."""
+    tables, then the handover runs' apart. pool: first the tables over each model's runs (`pool_runs`; their rows
+    are in results.json as "pooled", and in results.csv with their runs)."""
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(outcomes)
-    (out / "results.json").write_text(json.dumps({"rollouts": outcomes, "rows": rows}, indent=1))
+    pooled = pool_runs(outcomes) if pool else []
+    (out / "results.json").write_text(json.dumps({"rollouts": outcomes, "rows": rows, **({"pooled": pooled} if pool
+                                                                                        else {})}, indent=1))
     buf = io.StringIO()
     fields = ["model", "task", "tmc", "n", "sr", "sr_lo", "sr_hi", "ssr", "choice_acc", "chance",  # as before
-              "handover", "choice_lo", "choice_hi"]  # added for handover runs (issue 23)
+              "handover", "choice_lo", "choice_hi",  # added for handover runs (issue 23)
+              *(["runs"] if pool else [])]  # a pooled row's runs, ";"-joined (issue 26); empty for a run's own row
     w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
-    w.writerows(rows)
+    w.writerows(rows + [{**r, "runs": ";".join(r["runs"])} for r in pooled])
     (out / "results.csv").write_text(buf.getvalue())
     full = [r for r in rows if r["handover"] is None]
     hand = [r for r in rows if r["handover"] is not None]
-    (out / "results.md").write_text("\n".join(part for part in (_full_sections(full) if full else "",
+    (out / "results.md").write_text("\n".join(part for part in (_pooled_sections(pooled) if pooled else "",
+                                                               _full_sections(full) if full else "",
                                                                _handover_sections(hand) if hand else "") if part))
     return rows

@@ -11,7 +11,8 @@ import pytest
 
 from pipeline.errors import DimwamError
 from pipeline.evaluate import merge_runs, read_rollouts
-from pipeline.results import choices_table, detail_table, stages_table, success_table, summarize, wilson, write_results
+from pipeline.results import (choices_table, detail_table, pool_runs, stages_table, success_table, summarize, wilson,
+                              write_results)
 
 Z2 = 1.96 ** 2
 
@@ -262,6 +263,51 @@ def test_merge_runs_by_source_sets_trainings_of_one_model_side_by_side(tmp_path)
         merge_runs([seed0.parent, _write(tmp_path / "x" / "seed0" / "rollouts.jsonl", [])], tmp_path / "o", by_source=True)
     with pytest.raises(DimwamError, match="no rollouts of press_button in"):
         merge_runs([seed0.parent], tmp_path / "o", tasks=["press_button"])
+
+
+def test_pool_runs_pools_each_models_trainings_and_keeps_each_runs_rate(tmp_path):
+    """--pool: a model's runs (MODEL@RUN) in one cell, n = the runs' rollouts together, its Wilson interval over
+    them, each run's rate beside it; full-task and handover rollouts pooled apart; names without a run left out."""
+    def rec(model, seed, success, choice, handover=None):
+        return dict(_o(model, "rearrange_blocks", "M(1)", success, 2 if success else 1, n_stages=2, choice=choice,
+                       value=0, n_choices=2), seed=seed, handover=handover)
+    outcomes = ([rec("dimwam@s0", s, s < 3, 0) for s in range(4)] + [rec("dimwam@s1", s, s < 1, 0 if s < 2 else 1)
+                                                                     for s in range(4)]
+                + [rec("dimwam@s0", s, s < 2, 0, handover="decision") for s in range(4)]
+                + [rec("bc@s0", s, False, None) for s in range(4)] + [rec("plain", 0, True, 0)])
+    rows = {(r["model"], r["handover"]): r for r in pool_runs(outcomes)}
+    assert set(rows) == {("dimwam", None), ("dimwam", "decision"), ("bc", None)}
+    full = rows[("dimwam", None)]
+    assert (full["n"], full["sr"], full["runs"], full["run_sr"]) == (8, 0.5, ["s0", "s1"], [0.75, 0.25])
+    assert (full["sr_lo"], full["sr_hi"]) == pytest.approx(wilson(4, 8))
+    assert full["choice_acc"] == 0.75 and full["run_choice"] == [1.0, 0.5]
+    assert rows[("dimwam", "decision")]["runs"] == ["s0"] and rows[("dimwam", "decision")]["sr"] == 0.5
+    assert rows[("bc", None)]["choice_acc"] == 0.0 and rows[("bc", None)]["run_choice"] == [0.0]
+    write_results(tmp_path / "out", outcomes, pool=True)
+    md = (tmp_path / "out" / "results.md").read_text()
+    assert md.startswith("## Pooled over runs") and "Runs: s0, s1." in md
+    assert "| dimwam | rearrange_blocks | 2 | 8 | 50.0 [" in md and "| 75.0 · 25.0 | 75.0 [" in md
+    assert "| dimwam @ decision | rearrange_blocks | 1 | 4 | 50.0 [" in md
+    assert md.index("## Pooled") < md.index("## Full-task") < md.index("## Handover")
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["pooled"] == pool_runs(outcomes)
+    with open(tmp_path / "out" / "results.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [r["runs"] for r in table if r["model"] == "dimwam"] == ["s0;s1", "s0"]
+    assert all(r["runs"] == "" for r in table if "@" in r["model"])
+    write_results(tmp_path / "plain", outcomes)
+    assert "Pooled" not in (tmp_path / "plain" / "results.md").read_text()
+
+
+def test_results_cli_pools_runs(cli, user_error, tmp_path):
+    a = _write(tmp_path / "a" / "rollouts.jsonl", [_rec("dimwam", "put_back_block", s, s == 0, ckpt="a") for s in (0, 1)])
+    b = _write(tmp_path / "b" / "rollouts.jsonl", [_rec("dimwam", "put_back_block", s, True, ckpt="b") for s in (0, 1)])
+    user_error(cli("results", a.parent, "--pool", "--out", tmp_path / "o"), "--pool", "--by-source")
+    assert not (tmp_path / "o").exists()
+    proc = cli("results", a.parent, b.parent, "--by-source", "--pool", "--out", tmp_path / "o")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "| dimwam | put_back_block | 2 | 4 | 75.0 [" in proc.stdout and "| 50.0 · 100.0 |" in proc.stdout
+    again = cli("results", tmp_path / "o", "--pool", "--out", tmp_path / "o2")  # a merged run's names pool as they are
+    assert again.returncode == 0 and (tmp_path / "o2" / "results.md").read_text() == (tmp_path / "o" / "results.md").read_text()
 
 
 def test_results_cli_by_source_and_task(cli, user_error, tmp_path):
