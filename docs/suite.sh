@@ -20,6 +20,9 @@
 #                   1x32, 4x8, 8x12-noprog; the paper's Table IV
 #                   ablation is MODELS="1x32 4x8 dimwam 8x12-noprog" (a dimwam already trained in CKPT is reused)
 #   JOBS [2]        trainings at once, across tasks (one core each)
+#   TRAIN_NICE [10] the trainings' niceness: a task's rollouts, which start beside the next task's trainings, take
+#                   the cores first, so each task's table comes in without waiting for those trainings (the
+#                   pool's total time is the same; the rollouts' compute times, logged per rollout, are cleaner)
 #   WORKERS [2]     rollout processes                LOGS [data/logs] (appended to)   PRESET [default]
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
@@ -33,7 +36,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-50}; CKPT=${CKPT:-data/ckpt}; OUT=${OUT:-data/eval/suite}; WORKERS=${WORKERS:-2}
 LOGS=${LOGS:-data/logs}; DATA=${DATA:-data}; SET=${SET:-}; REPLAY_ARGS=${REPLAY_ARGS:-}; PRESET=${PRESET:-default}
-MODELS=${MODELS:-lingbot-va dimwam}; JOBS=${JOBS:-2}
+MODELS=${MODELS:-lingbot-va dimwam}; JOBS=${JOBS:-2}; TRAIN_NICE=${TRAIN_NICE:-10}
 HANDOVER=${HANDOVER-decision}; HANDOVER_OUT=${HANDOVER_OUT:-$OUT-handover}
 tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(put_back_block swap_blocks rearrange_blocks observe_and_pick_up press_button)
 sets=(); for s in $SET; do sets+=(--set "$s"); done
@@ -91,8 +94,8 @@ for task in "${tasks[@]}"; do
     printf '\n== %s dimwam train %s --out %s %s --resume %s\n' "$(date -u +%FT%TZ)" "$data" "$CKPT/$task/$m" \
       "$(model_args "$m")" "${sets[*]}" >> "$log"
     # shellcheck disable=SC2046
-    OMP_NUM_THREADS=1 dimwam train "$data" --out "$CKPT/$task/$m" $(model_args "$m") --resume "${sets[@]}" \
-      >> "$log" 2>&1 &
+    OMP_NUM_THREADS=1 nice -n "$TRAIN_NICE" dimwam train "$data" --out "$CKPT/$task/$m" $(model_args "$m") --resume \
+      "${sets[@]}" >> "$log" 2>&1 &
     running+=($!); task_of[$!]=$task; ckpts[$task]+=" $CKPT/$task/$m"
   done
 done

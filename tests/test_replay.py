@@ -601,7 +601,7 @@ def test_suite_script_refuses_an_unknown_model(run, tmp_path):
 def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     """The pool of JOBS trainings spans the tasks: the next task's training starts when a core frees up, not when
     the slower training of the task before ends; each task's replay starts once its own trainings are done, then
-    its handover replay (none with HANDOVER empty), one replay at a time. A failed training skips only its task's replay and fails the run. A stand-in `dimwam`
+    its handover replay (none with HANDOVER empty), one replay at a time, ahead of the trainings (TRAIN_NICE). A failed training skips only its task's replay and fails the run. A stand-in `dimwam`
     (train sleeps by model, replay sleeps) logs when each command starts and ends."""
     bin_ = tmp_path / "bin"
     bin_.mkdir()
@@ -610,7 +610,7 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
         'name=$1:$(basename "$(dirname "$4")")/$(basename "$4")\n'
         'if [ "$1" = replay ]; then kind=replay; case " $* " in *" --handover "*) kind=handover ;; esac\n'
         '  while [ "$1" != --task ]; do shift; done; name=$kind:$2; fi\n'
-        'echo "$name start $(now)" >> "$EVENTS"\n'
+        'echo "$name start $(now)" >> "$EVENTS"\necho "$name $(nice)" >> "$EVENTS.nice"\n'
         'case $name in *lingbot-va) sleep 0.5 ;; train:*) sleep 2 ;; replay:*|handover:*) sleep 1 ;; esac\n'
         'echo "$name end $(now)" >> "$EVENTS"\n'
         '[ -n "$FAIL" ] && [ "$name" = "train:$FAIL" ] && exit 5\nexit 0\n')
@@ -637,6 +637,10 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     spans = sorted((t[k + x, "start"], t[k + x, "end"]) for x in (a, b) for k in ("replay:", "handover:"))
     assert all(one[1] <= two[0] for one, two in zip(spans, spans[1:]))  # one replay at a time
     assert all(t["handover:" + x, "start"] >= t["replay:" + x, "end"] for x in (a, b))  # a task's handover after its full
+    nice = dict(line.split() for line in (tmp_path / "events0.nice").read_text().splitlines())
+    base = int(nice["replay:" + a])  # the rollouts keep the caller's niceness, the trainings yield to them
+    assert {k: int(v) - base for k, v in nice.items() if k.startswith("train:")} == \
+        {f"train:{x}/{m}": 10 for x in (a, b) for m in ("lingbot-va", "dimwam")}
     proc, t = suite(a, HANDOVER="")
     assert proc.returncode == 0 and ("replay:" + a, "end") in t and ("handover:" + a, "start") not in t, proc.stderr
     proc, t = suite(a, b, FAIL=f"{a}/dimwam")
