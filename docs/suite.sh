@@ -30,8 +30,8 @@
 #   HANDOVER_OUT [OUT-handover]   its evaluation dir (handover and full runs are never mixed in one table)
 # The datasets are collected and encoded beforehand (the others with --encoder data/pbb/encoder, so that all
 # tasks share one latent space; commands in docs/results.md), balanced over the memory values (`--balance`): at
-# the default recipe 50 demonstrations of put_back_block and 120 of swap_blocks (docs/results.md, "The motor
-# table"); the other tasks' counts are not measured at this recipe yet.
+# the default recipe 50 demonstrations of put_back_block and 120 of every other task (docs/results.md, "The motor
+# table"; 120 measured for swap_blocks, taken for the others).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-50}; CKPT=${CKPT:-data/ckpt}; OUT=${OUT:-data/eval/suite}; WORKERS=${WORKERS:-2}
