@@ -6,8 +6,8 @@
 # For each task: DiM-WAM 8x12 and the no-memory baseline (LingBot-VA) trained on the same dataset with the same
 # preset (one core each, JOBS at once), then EPISODES closed-loop rollouts of each on the same held-out seeds into
 # one OUT, whose results.md is the suite table, and as many handover rollouts (the expert drives up to the
-# decision, the policy watches, then acts: issue 23) into HANDOVER_OUT, whose results.md is the handover table. Every stage resumes: rerun the same command after an interruption
-# and finished work is kept (trainings continue from their last checkpoint, replay skips the rollouts it has).
+# decision, the policy watches, then acts: issue 23) into HANDOVER_OUT, whose results.md is the handover table.
+# Every stage resumes: rerun the same command after an interruption and finished work is kept (trainings continue from their last checkpoint, replay skips the rollouts it has).
 # Settings through the environment (defaults in brackets):
 #   EPISODES [50]   rollouts per task and model      CKPT [data/ckpt]   checkpoints: CKPT/TASK/<model>
 #   OUT [data/eval/suite]   evaluation dir           SET []   extra `dimwam train --set` assignments, e.g.
@@ -55,18 +55,18 @@ mkdir -p "$LOGS"
 # since they write one OUT.
 declare -A task_of=() left=() ckpts=()
 running=() replays=() failed=()
+rollouts() {  # task log-name replay-options...: the task's models' rollouts, logged to LOGS/suite_<log-name>_<task>.log
+  local task=$1 name=$2; shift 2
+  echo "== $task: $name $(date -u +%FT%TZ)"
+  # shellcheck disable=SC2086
+  OMP_NUM_THREADS=1 dimwam replay ${ckpts[$task]} --task "$task" --episodes "$EPISODES" --workers "$WORKERS" "$@" \
+    $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_${name}_$task.log"
+}
 replay() {  # task: the rollouts of the task's models, full then handover, in the background, one replay at a time
   (
     flock 9
-    echo "== $1: replay $(date -u +%FT%TZ)"
-    # shellcheck disable=SC2086
-    OMP_NUM_THREADS=1 dimwam replay ${ckpts[$1]} --task "$1" --episodes "$EPISODES" --workers "$WORKERS" \
-      --out "$OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_replay_$1.log"
-    [ -n "$HANDOVER" ] || exit 0
-    echo "== $1: handover replay ($HANDOVER) $(date -u +%FT%TZ)"
-    # shellcheck disable=SC2086
-    OMP_NUM_THREADS=1 dimwam replay ${ckpts[$1]} --task "$1" --episodes "$EPISODES" --workers "$WORKERS" \
-      --handover "$HANDOVER" --out "$HANDOVER_OUT" $REPLAY_ARGS 2>&1 | tee -a "$LOGS/suite_handover_$1.log"
+    rollouts "$1" replay --out "$OUT"
+    [ -z "$HANDOVER" ] || rollouts "$1" handover --handover "$HANDOVER" --out "$HANDOVER_OUT"
   ) 9> "$LOGS/.suite_replay.lock" &
   replays+=($!)
 }
@@ -102,5 +102,6 @@ done
 while [ "${#running[@]}" -gt 0 ]; do reap; done
 rc=0; for p in "${replays[@]}"; do wait "$p" || rc=$?; done
 [ ${#failed[@]} -eq 0 ] || { echo "docs/suite.sh: no rollouts for ${failed[*]}: a training failed" >&2; exit 1; }
-[ "$rc" -eq 0 ] || { echo "docs/suite.sh: a replay failed (exit $rc), see $LOGS/suite_replay_*.log" >&2; exit "$rc"; }
+[ "$rc" -eq 0 ] || { echo "docs/suite.sh: a replay failed (exit $rc), see $LOGS/suite_{replay,handover}_*.log" >&2
+                     exit "$rc"; }
 echo "== done $(date -u +%FT%TZ): $OUT/results.md${HANDOVER:+, $HANDOVER_OUT/results.md}"

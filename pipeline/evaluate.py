@@ -283,7 +283,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
     merged records (a rerun of the same merge, or OUT named among the sources), so nothing in it is lost.
     pool: the tables also pool each model's runs (models named MODEL@RUN, by by_source now or by an earlier
     merge; `pipeline.results.pool_runs`)."""
-    from pipeline.results import write_results
+    from pipeline.results import run_model, split_run, write_results
 
     paths = [Path(src) / ROLLOUTS if Path(src).is_dir() else Path(src) for src in sources]
     target = Path(out) / ROLLOUTS
@@ -300,7 +300,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
             if (tasks and rec["task"] not in tasks) or (filter_handover and rec.get("handover") != handover):
                 continue
             if by_source:
-                rec = {**rec, "model": f"{rec['model']}@{label}"}
+                rec = {**rec, "model": run_model(rec["model"], label)}
             key = rollout_key(rec)
             if key in merged:
                 old, where = merged[key]
@@ -315,7 +315,7 @@ def merge_runs(sources: list[Path], out: Path, by_source: bool = False, tasks: l
         what += f" with handover {handover or 'none'}" if filter_handover else ""
         raise DimwamError(f"no rollouts{what} in {', '.join(map(str, sources))}; run `dimwam replay` first")
     records = [rec for rec, _ in merged.values()]
-    if pool and not any("@" in rec["model"] for rec in records):
+    if pool and all(split_run(rec["model"])[1] is None for rec in records):
         raise DimwamError("--pool pools the runs of a model, named MODEL@RUN, and these rollouts name none; give "
                           "--by-source too (each source one run), or sources merged with it")
     if target.exists():  # rewriting OUT must not lose a rollout: each of its records must be among the merged

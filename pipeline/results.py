@@ -152,6 +152,17 @@ def handover_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def run_model(model: str, run: str) -> str:
+    """A model's name in a table of several runs of it (`dimwam results --by-source`): MODEL@RUN."""
+    return f"{model}@{run}"
+
+
+def split_run(name: str) -> tuple[str, str | None]:
+    """The inverse of `run_model`: MODEL@RUN -> (MODEL, RUN); a name without a run -> (name, None)."""
+    model, sep, run = name.rpartition("@")
+    return (model, run) if sep else (name, None)
+
+
 def pool_runs(outcomes: list[dict]) -> list[dict]:
     """Rows per (model, task, handover point) over all runs of a model: the outcomes of models named MODEL@RUN
     (`dimwam results --by-source`) pooled under MODEL. Each row also says its runs ("runs": RUN names, in order
@@ -159,8 +170,8 @@ def pool_runs(outcomes: list[dict]) -> list[dict]:
     which treats every rollout as one sample, leaves out. Models named without a run are left out."""
     runs = defaultdict(dict)  # (model, task, handover) -> {run: outcomes}
     for o in outcomes:
-        if "@" in o["model"]:
-            model, run = o["model"].rsplit("@", 1)
+        model, run = split_run(o["model"])
+        if run is not None:
             runs[(model, o["task"], o.get("handover"))].setdefault(run, []).append(o)
     rows = []
     for (model, task, handover), by_run in runs.items():

@@ -39,6 +39,7 @@ def results(
 
         handover = Handover.parse(handover).point
     records = merge_runs(sources, out, by_source=by_source, tasks=task or None,
-                         handover=None if handover == "none" else handover, filter_handover=handover is not None, pool=pool)
+                         handover=None if handover == "none" else handover, filter_handover=handover is not None,
+                         pool=pool)
     typer.echo(f"{len(records)} rollouts from {len(sources)} source(s) -> {out}", err=True)
     typer.echo((out / "results.md").read_text())

@@ -601,8 +601,9 @@ def test_suite_script_refuses_an_unknown_model(run, tmp_path):
 def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     """The pool of JOBS trainings spans the tasks: the next task's training starts when a core frees up, not when
     the slower training of the task before ends; each task's replay starts once its own trainings are done, then
-    its handover replay (none with HANDOVER empty), one replay at a time, ahead of the trainings (TRAIN_NICE). A failed training skips only its task's replay and fails the run. A stand-in `dimwam`
-    (train sleeps by model, replay sleeps) logs when each command starts and ends."""
+    its handover replay (none with HANDOVER empty), one replay at a time, ahead of the trainings (TRAIN_NICE). A
+    failed training skips only its task's replay and fails the run. A stand-in `dimwam` (train sleeps by model,
+    replay sleeps) logs when each command starts and ends."""
     bin_ = tmp_path / "bin"
     bin_.mkdir()
     (bin_ / "dimwam").write_text(
