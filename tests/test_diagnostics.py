@@ -190,3 +190,19 @@ def test_ladder_script_refuses_an_unknown_rung_before_running_anything(tmp_path)
     assert not (tmp_path / "logs").exists() and not (tmp_path / "out").exists()  # nothing trained or written
     proc = subprocess.run(["bash", str(ROOT / "docs" / "ladder.sh")], capture_output=True, text=True)
     assert proc.returncode != 0 and "usage: docs/ladder.sh TASK" in proc.stderr
+
+
+def test_evidence_swap_pairs_share_the_layout_and_differ_in_the_memory_value():
+    """diagnostics/evidence_swap.py: B differs from A in the memory value; where the variant records a layout
+    (observe_and_pick_up's candidate order) B has A's; each demonstration is used once."""
+    import evidence_swap
+
+    infos = [{"value": 0, "variant": {"slot_colours": [0, 1, 2]}},
+             {"value": 1, "variant": {"slot_colours": [2, 1, 0]}},
+             {"value": 0, "variant": {"slot_colours": [2, 1, 0]}},
+             {"value": 2, "variant": repr({"slot_colours": [0, 1, 2]})},  # stores that kept the variant as text
+             {"value": 1},  # a task without a layout: any other value
+             {"value": 1}]
+    assert evidence_swap.pairs_of(infos, 10) == [(0, 3), (1, 2)]
+    assert evidence_swap.pairs_of([{"value": 0}, {"value": 0}, {"value": 1}], 10) == [(0, 2)]
+    assert evidence_swap.pairs_of(infos, 1) == [(0, 3)]
