@@ -12,11 +12,14 @@ From the rollout bags `dimwam replay` wrote (pipeline/policy.py lists their topi
 Design choices:
 - One episode per figure, as in the paper, which warns that one episode shows no general trend. By default
   the first successful rollout (lowest seed) of each model and task, else its first rollout.
-- Both axes of the events figure are in segments (decisions), the memory's own time base: the model writes
-  the observation of segment i with timestamp i (dimwam/wam.py `observe`), so the diagonal y = x is the
-  latest slot and merged events (mass > 1) sit at mass-weighted fractional times (eq:mass_merge). The task's
-  stage changes (vertical lines) and the memory evidence interval (shaded band) are converted from control
-  steps to segments with J, the control steps between two decisions read off the bag's timestamps.
+- Both axes of the events figure are in segments, the memory's own time base: the model writes the
+  observation of segment i with timestamp i (dimwam/stream.py `observe`), so the diagonal y = x is the latest
+  slot and merged events (mass > 1) sit at mass-weighted fractional times (eq:mass_merge). Each decision (x) sits
+  at its segment, and the task's stage changes (vertical lines) and the memory evidence interval (shaded band)
+  are converted from control steps to segments with the segment's length (the bag's `actions_per_segment`, J).
+  A decision is not always one segment: with an action horizon (model.flow.execute_segments, the default recipe's
+  E = 2) the policy decides every E segments; before session 26 the figure took the decision period for J, which
+  drew the band and the stages at 1/E of their segment on those checkpoints' figures.
 - PCA is plain SVD of the centred valid tokens (numpy; no sklearn dependency for two components).
 - A model without memory (the LingBot-VA baseline) writes no /memory topics: its memory figures are skipped
   with a note, the success chart still includes it.
@@ -32,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dimwam.observation import TMC_STRIDE
 from pipeline.bag import (MEMORY_BANK_KINDS, MEMORY_TOKENS_TOPIC, STAGE_TOPIC, BagReader, decode_array, find_bags,
                           memory_bank_topic, parse_memory_bank_topic)
 from pipeline.errors import DimwamError
@@ -56,8 +60,18 @@ class MemoryTrace:
 
     @property
     def J(self) -> int:
-        """Control steps per decision."""
-        return int(self.steps[1] - self.steps[0]) if len(self.steps) > 1 else 1
+        """Control steps per segment, the memory timestamps' unit: the bag's `actions_per_segment` (replays since
+        session 26); for older bags frame_stride × the task's input-frame stride, which is what this project's
+        policies observe at (pipeline/policy.py)."""
+        if self.meta.get("actions_per_segment"):
+            return int(self.meta["actions_per_segment"])
+        stride = int(self.meta.get("env_config", {}).get("frame_stride", 1))
+        return stride * TMC_STRIDE.get(self.meta.get("tmc"), 1)
+
+    @property
+    def decision_steps(self) -> int:
+        """Control steps between two decisions, read off the bag's timestamps (E·J with an action horizon)."""
+        return int(self.steps[1] - self.steps[0]) if len(self.steps) > 1 else self.J
 
 
 def _step(t_ns: int, control_freq: float) -> int:
@@ -151,13 +165,14 @@ def plot_retained_events(trace: MemoryTrace, path: Path) -> Path:
     scale = 40.0 / max(1.0, float(trace.mass[trace.valid].max()) if trace.valid.any() else 1.0)
     every = max(1, -(-T // MAX_COLUMNS))  # draw every `every`-th decision (and the last): dots stay apart
     rows = np.unique(np.r_[np.arange(0, T, every), T - 1])
-    d = np.broadcast_to(rows[:, None], (len(rows), N))  # (T', N) decision index of each drawn slot
+    x = trace.steps / J  # each decision at its segment
+    d = np.broadcast_to(x[rows][:, None], (len(rows), N))  # (T', N) segment of the decision of each drawn slot
     ev = trace.meta.get("evidence") or [None, None]
     for k, ax in enumerate(axes[:, 0]):
         v = trace.valid[rows, k]  # (T', N)
         ax.scatter(d[v], trace.time[rows, k][v], s=4 + scale * trace.mass[rows, k][v], color=colours(k % 10),
                    alpha=0.6, linewidths=0)
-        ax.plot([0, T - 1], [0, T - 1], color="0.8", lw=0.6, zorder=0)  # y = x: the latest slot
+        ax.plot([0, x[-1]], [0, x[-1]], color="0.8", lw=0.6, zorder=0)  # y = x: the latest slot
         if ev[0] is not None and ev[1] is not None:
             ax.axhspan(ev[0] / J, ev[1] / J, color="gold", alpha=0.25, lw=0, zorder=0)
         for step, name in trace.stages:
@@ -169,7 +184,8 @@ def plot_retained_events(trace: MemoryTrace, path: Path) -> Path:
                         ha="left", va="bottom")
         ax.text(0.005, 0.95, f"bank {k}", transform=ax.transAxes, fontsize=8, va="top", weight="bold")
         ax.tick_params(labelsize=7)
-    axes[-1, 0].set_xlabel(f"decision (segment; {J} control steps each) — task progress →")
+    axes[-1, 0].set_xlabel(f"decision, at its segment ({J} control steps each; a decision every "
+                           f"{trace.decision_steps}) — task progress →")
     fig.supylabel("retained event timestamp (segment)", fontsize=9)
     note = " · shaded: memory evidence" if ev[0] is not None and ev[1] is not None else ""
     note += f" · 1 in {every} decisions shown" if every > 1 else ""

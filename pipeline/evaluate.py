@@ -138,7 +138,8 @@ def replay_one(job: ReplayJob, cache: dict):
         driver = HandoverDriver(policy, Handover.parse(job.handover))
     source = {"checkpoint": job.ckpt} if job.policy is None else {"checkpoint": None, "policy": job.policy}
     rec = run_episode(env, job.seed, driver, bag_path=job.bag_path, max_steps=job.max_steps, stop_on_success=True,
-                      bag_meta={"model": job.model_name, **source, "handover": job.handover})
+                      bag_meta={"model": job.model_name, **source, "handover": job.handover,
+                                "actions_per_segment": getattr(policy, "J", None)})  # the memory's time unit
     info = dict(rec.info, model=job.model_name, **source, bag=Path(rec.bag).name if rec.bag else None,
                 compute_s_per_decision=sum(policy.compute_s) / max(1, len(policy.compute_s)),
                 decisions=policy.decisions, actions_per_decision=policy.per_decision, **job.sampling())

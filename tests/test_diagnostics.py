@@ -206,3 +206,39 @@ def test_evidence_swap_pairs_share_the_layout_and_differ_in_the_memory_value():
     assert evidence_swap.pairs_of(infos, 10) == [(0, 3), (1, 2)]
     assert evidence_swap.pairs_of([{"value": 0}, {"value": 0}, {"value": 1}], 10) == [(0, 2)]
     assert evidence_swap.pairs_of(infos, 1) == [(0, 3)]
+
+
+def _trace(meta, steps, time, mass, valid=None):
+    from pipeline.analysis import MemoryTrace
+
+    time, mass = np.asarray(time, float), np.asarray(mass, float)
+    return MemoryTrace(meta=meta, steps=np.asarray(steps), time=time, mass=mass,
+                       valid=np.ones(time.shape, bool) if valid is None else np.asarray(valid), tokens=None)
+
+
+def test_memory_time_unit_is_the_segment_not_the_decision():
+    """With an action horizon the policy decides every E segments: the memory's timestamps stay in segments
+    (actions_per_segment control steps), which older bags imply by frame_stride x the task's input-frame stride."""
+    z = np.zeros((3, 1, 2))
+    t = _trace({"actions_per_segment": 4}, [0, 8, 16], z, z)
+    assert (t.J, t.decision_steps) == (4, 8)
+    old = _trace({"env_config": {"frame_stride": 4}, "tmc": "M(n)"}, [0, 16, 32], z, z)
+    assert (old.J, old.decision_steps) == (8, 16)
+
+
+def test_memory_evidence_counts_the_evidence_events_at_the_decision():
+    """diagnostics/memory_evidence.py: at the first decision at or after decision_step, the events before the
+    evidence interval's end (in segments), their share of each bank's mass, and where each bank's top mass is."""
+    import memory_evidence
+
+    meta = {"actions_per_segment": 4, "decision_step": 14, "evidence": [0, 20]}  # evidence: segments [0, 5)
+    steps = [0, 8, 16]
+    time = np.zeros((3, 2, 3))
+    mass = np.ones((3, 2, 3))
+    time[2] = [[1, 4.5, 9], [6, 7, 8]]  # bank 0: two evidence events (4.5 < 5), bank 1 none
+    mass[2] = [[5, 1, 2], [1, 1, 2]]
+    valid = np.ones((3, 2, 3), bool)
+    valid[2, 0, 1] = False  # an invalid slot does not count
+    m = memory_evidence.at_decision(_trace(meta, steps, time, mass, valid))
+    assert m["step"] == 16 and m["events"] == [1, 0] and m["banks"] == 2
+    assert m["share"] == pytest.approx((5 / 7 + 0) / 2) and m["top_in_evidence"] == 1

@@ -415,6 +415,7 @@ def test_read_trace_matches_the_bag(run):
     T = MAX_STEPS // run.J
     assert trace.time.shape == trace.mass.shape == trace.valid.shape == (T, K, N)
     assert trace.steps.tolist() == list(range(0, MAX_STEPS, run.J)) and trace.J == run.J
+    assert trace.meta["actions_per_segment"] == run.J == trace.decision_steps  # one segment per decision here
     assert np.array_equal(trace.tokens, _arrays(_bag(run, MEM), "/memory/tokens")[-1])
     assert np.array_equal(trace.mass[:, 1], np.stack(_arrays(_bag(run, MEM), "/memory/bank_1/mass")))
     assert trace.stages and trace.stages[-1][1] == "end:failure"
