@@ -242,3 +242,37 @@ def test_memory_evidence_counts_the_evidence_events_at_the_decision():
     m = memory_evidence.at_decision(_trace(meta, steps, time, mass, valid))
     assert m["step"] == 16 and m["events"] == [1, 0] and m["banks"] == 2
     assert m["share"] == pytest.approx((5 / 7 + 0) / 2) and m["top_in_evidence"] == 1
+
+
+def test_memory_probe_reads_each_step_and_finds_a_planted_variable(one_thread):
+    """diagnostics/memory_probe.py on a debug model: the three feature vectors have the shapes of their steps, the
+    memory step takes only the evidence interval's slots, and the probe reads a variable planted in the features
+    (and not one that is absent)."""
+    import memory_probe
+    from dimwam.config import get_preset
+    from dimwam.wam import WorldActionModel
+    from pipeline.dataset import Episode
+
+    cfg = get_preset("debug").model
+    torch.manual_seed(0)
+    model = WorldActionModel(cfg).eval()
+    c, K, D = cfg.backbone, cfg.memory.banks, cfg.memory.dim
+    J, F = c.actions_per_segment, 12
+    ep = Episode(latents=torch.randn(F, c.cameras, c.latent_channels, c.latent_size, c.latent_size),
+                 actions=torch.randn(F * J, c.action_dim), action_mask=torch.ones(F * J, dtype=torch.bool),
+                 instruction="pick it", task="t", tmc="M(1)", seed=0)
+    info = {"decision_step": 8 * J, "evidence": [0, 3 * J]}
+    feat, cand, held = memory_probe.features(model, ep, info, frame=1)
+    Lv = model.event_features(ep.latents[:1][None]).shape[2]
+    assert feat.shape == (Lv * D,) and cand.shape == (K * D,) and held.shape == (K * D,)
+    # with the early slots pushed out of the evidence interval, the memory step has nothing to average
+    late = {"decision_step": 8 * J, "evidence": [0, 1]}
+    with pytest.raises(SystemExit, match="not inside the evidence interval"):
+        memory_probe.features(model, ep, late, frame=1)
+    assert np.all(memory_probe.features(model, ep, late, frame=0)[2] != 0)  # frame 0's events: timestamps 0 < 1
+    rng = np.random.default_rng(0)
+    values = np.arange(60) % 3
+    noise = rng.normal(size=(60, 40))
+    planted = noise + 3 * np.eye(3)[values] @ rng.normal(size=(3, 40))
+    assert memory_probe.probe(planted, values) == 1.0
+    assert memory_probe.probe(noise, values) < 0.6
