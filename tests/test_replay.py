@@ -641,8 +641,9 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     assert all(t["handover:" + x, "start"] >= t["replay:" + x, "end"] for x in (a, b))  # a task's handover after its full
     nice = dict(line.split() for line in (tmp_path / "events0.nice").read_text().splitlines())
     base = int(nice["replay:" + a])  # the rollouts keep the caller's niceness, the trainings yield to them
+    want = min(base + 10, 19) - base  # nice caps at 19: a test run under `nice -n 15` sees trainings 4 above it
     assert {k: int(v) - base for k, v in nice.items() if k.startswith("train:")} == \
-        {f"train:{x}/{m}": 10 for x in (a, b) for m in ("lingbot-va", "dimwam")}
+        {f"train:{x}/{m}": want for x in (a, b) for m in ("lingbot-va", "dimwam")}
     proc, t = suite(a, HANDOVER="")
     assert proc.returncode == 0 and ("replay:" + a, "end") in t and ("handover:" + a, "start") not in t, proc.stderr
     proc, t = suite(a, b, FAIL=f"{a}/dimwam")
