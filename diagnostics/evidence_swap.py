@@ -18,15 +18,13 @@ absolute joint difference, rad):
 """
 from __future__ import annotations
 
-import ast
 from dataclasses import replace
 
 import numpy as np
 
 
 def _variant(info: dict) -> dict:
-    v = info.get("variant", {})
-    return ast.literal_eval(v) if isinstance(v, str) else dict(v)
+    return dict(info.get("variant", {}))
 
 
 def same_layout(a: dict, b: dict) -> bool:

@@ -17,6 +17,7 @@ the variable is lost: the policy cannot choose by what its memory no longer hold
 """
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -34,9 +35,10 @@ STEPS = ("event features of the evidence frame", "the writer's candidate events 
 def features(model, episode, info: dict, frame: int) -> list[np.ndarray]:
     """The three feature vectors of `STEPS` for one demonstration (teacher-forced up to its decision)."""
     J = model.cfg.backbone.actions_per_segment
-    decision, end = info["decision_step"] // J, -(-int(info["evidence"][1]) // J)  # in segments
+    # the evidence interval's end in segments, as memory_evidence.py takes it: a segment k is inside when k < end
+    decision, end = info["decision_step"] // J, float(info["evidence"][1]) / J
     if not 0 <= frame < end:
-        raise SystemExit(f"--frame {frame} is not inside the evidence interval (segments 0-{end - 1})")
+        raise SystemExit(f"--frame {frame} is not inside the evidence interval (segments 0-{math.ceil(end) - 1})")
     pol = model.stream(episode.instruction, 1, None)
     for k in range(min(decision + 1, episode.latents.shape[0])):
         pol.observe(episode.latents[k][None], None if k == 0 else episode.actions[(k - 1) * J:k * J][None])

@@ -200,7 +200,7 @@ def test_evidence_swap_pairs_share_the_layout_and_differ_in_the_memory_value():
     infos = [{"value": 0, "variant": {"slot_colours": [0, 1, 2]}},
              {"value": 1, "variant": {"slot_colours": [2, 1, 0]}},
              {"value": 0, "variant": {"slot_colours": [2, 1, 0]}},
-             {"value": 2, "variant": repr({"slot_colours": [0, 1, 2]})},  # stores that kept the variant as text
+             {"value": 2, "variant": {"slot_colours": [0, 1, 2]}},
              {"value": 1},  # a task without a layout: any other value
              {"value": 1}]
     assert evidence_swap.pairs_of(infos, 10) == [(0, 3), (1, 2)]
