@@ -1,6 +1,6 @@
 """Where on its way into DiM-WAM's memory is the task's deciding variable lost? A linear probe at each step.
 
-    python diagnostics/memory_probe.py data/suite/observe_and_pick_up CKPT [more ckpts] [--frame 2]
+    python diagnostics/memory_probe.py data/suite/observe_and_pick_up CKPT [more ckpts] [--frame 2] [--by-part]
 
 For every demonstration, teacher-forced (`pipeline/teacher_forced.py`), three feature vectors of the same
 evidence, each probed for the memory variable (ridge to its one-hot, cross-validated by episode, as
@@ -12,7 +12,8 @@ evidence, each probed for the memory variable (ridge to its one-hot, cross-valid
 3. the memory tokens of the evidence events at the decision: after observing frames 0..decision, per bank the
    mean of the valid slots whose timestamp lies inside the evidence interval (merged events included: they sit at
    mass-weighted times, eq:mass_merge), concatenated over the banks (zeros for a bank without one).
-Printed per checkpoint, with the probe's accuracy against chance. A step whose accuracy falls to chance is where
+Printed per checkpoint, with the probe's accuracy against chance; `--by-part` takes steps 1 and 2 apart (each token,
+each bank's candidate) and names the token each bank's writer query weighs most. A step whose accuracy falls to chance is where
 the variable is lost: the policy cannot choose by what its memory no longer holds.
 """
 from __future__ import annotations
@@ -51,6 +52,25 @@ def features(model, episode, info: dict, frame: int) -> list[np.ndarray]:
     return [feat.numpy().ravel(), cand.numpy().ravel(), held.ravel()]
 
 
+@torch.no_grad()
+def writer_attention(model, episode, frame: int) -> np.ndarray:
+    """(K, Lv): each bank's weights over the frame's event-feature tokens when the writer makes its candidate
+    (a_{i,k,j} of eq:bank_conditioned_extraction)."""
+    feat = model.event_features(episode.latents[frame][None, None])[0]  # (1, Lv, D)
+    return model.dhem.writer.attention(feat)[1][0].numpy()
+
+
+def by_part(rows: list[list[np.ndarray]], attention: np.ndarray, values: np.ndarray, Lv: int, K: int) -> dict:
+    """Steps 1 and 2 taken apart: the probe on each event-feature token and on each bank's candidate alone, and
+    the token each bank's writer query weighs most (mean weights over the demonstrations, attention (E, K, Lv))."""
+    feat = np.stack([r[0] for r in rows]).reshape(len(rows), Lv, -1)
+    cand = np.stack([r[1] for r in rows]).reshape(len(rows), K, -1)
+    mean = attention.mean(0)  # (K, Lv)
+    return {"token": [probe(feat[:, j], values) for j in range(Lv)],
+            "bank": [probe(cand[:, k], values) for k in range(K)],
+            "top_token": mean.argmax(1).tolist(), "top_weight": mean.max(1).tolist()}
+
+
 def probe(x: np.ndarray, values: np.ndarray, folds: int = 5) -> float:
     """Cross-validated accuracy of a ridge probe from x (n, d) to the discrete values (n,), one episode per row."""
     onehot = np.eye(int(values.max()) + 1)[values]
@@ -63,6 +83,8 @@ def main():
 
     ap = parser(episodes=120, segments=0, segments_help="unused: every demonstration is observed to its decision")
     ap.add_argument("--frame", type=int, default=2, help="the evidence frame (segment) probed at steps 1 and 2")
+    ap.add_argument("--by-part", action="store_true", help="also steps 1 and 2 per token and per bank, and the token "
+                    "each bank's writer query weighs most: whether the writer attends where the variable is")
     args = ap.parse_args()
     info_of = {i["seed"]: i for st in open_stores([args.data]) for i in st.infos()}
     for ck, model, step, eps in checkpoints_on(args.data, args.ckpts, args.episodes):
@@ -76,6 +98,13 @@ def main():
         for name, i in zip(STEPS, range(3)):
             x = np.stack([r[i] for r in rows])
             print(f"  {name} ({x.shape[1]} dims): {100 * probe(x, values):.0f}%", flush=True)
+        if args.by_part:
+            att = np.stack([writer_attention(model, e, args.frame) for e in eps])  # (E, K, Lv)
+            part = by_part(rows, att, values, Lv=att.shape[2], K=att.shape[1])
+            print("  per event-feature token: " + " ".join(f"{100 * a:.0f}%" for a in part["token"]))
+            print("  per bank's candidate:    " + " ".join(f"{100 * a:.0f}%" for a in part["bank"]))
+            print("  each bank's most-weighed token (mean weight): " + " ".join(
+                f"{j} ({w:.2f})" for j, w in zip(part["top_token"], part["top_weight"])))
 
 
 if __name__ == "__main__":

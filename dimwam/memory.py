@@ -281,15 +281,20 @@ class EventWriter(nn.Module):
         self.w_h = nn.Linear(D, R, bias=False)
         self.ffn = nn.Sequential(nn.Linear(D, cfg.ffn_mult * D), nn.GELU(), nn.Linear(cfg.ffn_mult * D, D))
 
-    def forward(self, features, mask=None):
-        """features (B, L, D), mask (B, L) bool (True = real token) or None -> candidates (B, K, D)."""
+    def attention(self, features, mask=None):
+        """features (B, L, D), mask (B, L) bool (True = real token) or None -> (normalised features h (B, L, D),
+        each bank's token weights a_{i,k,j} (B, K, L)); eq:bank_normalization, eq:bank_conditioned_extraction."""
         h = self.ln_x(features)  # (B, L, D) eq:bank_normalization
         r = self.ln_q(self.queries)  # (K, D) eq:bank_normalization
         q, k = self.w_q(r), self.w_h(h)  # (K, R), (B, L, R)
         logits = torch.einsum("kr,blr->bkl", q, k) / q.shape[-1] ** 0.5  # (B, K, L) eq:bank_conditioned_extraction
         if mask is not None:
             logits = logits.masked_fill(~mask[:, None, :], torch.finfo(logits.dtype).min)
-        a = logits.softmax(dim=-1)  # (B, K, L) token weights a_{i,k,j}
+        return h, logits.softmax(dim=-1)
+
+    def forward(self, features, mask=None):
+        """features (B, L, D), mask (B, L) bool (True = real token) or None -> candidates (B, K, D)."""
+        h, a = self.attention(features, mask)  # (B, L, D), (B, K, L)
         s = torch.einsum("bkl,bld->bkd", a, h)  # (B, K, D) attended summary s_{i,k}
         return s + self.ffn(self.ln_o(s))  # (B, K, D) candidate u~_{i,k}, eq:bank_conditioned_extraction
 
