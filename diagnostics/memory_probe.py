@@ -13,8 +13,8 @@ evidence, each probed for the memory variable (ridge to its one-hot, cross-valid
    mean of the valid slots whose timestamp lies inside the evidence interval (merged events included: they sit at
    mass-weighted times, eq:mass_merge), concatenated over the banks (zeros for a bank without one).
 Printed per checkpoint, with the probe's accuracy against chance; `--by-part` takes steps 1 and 2 apart (each token,
-each bank's candidate) and names the token each bank's writer query weighs most. A step whose accuracy falls to chance is where
-the variable is lost: the policy cannot choose by what its memory no longer holds.
+each bank's candidate) and names the token each bank's writer query weighs most. A step whose accuracy falls to
+chance is where the variable is lost: the policy cannot choose by what its memory no longer holds.
 """
 from __future__ import annotations
 
