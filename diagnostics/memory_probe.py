@@ -53,18 +53,18 @@ def features(model, episode, info: dict, frame: int) -> list[np.ndarray]:
 
 
 @torch.no_grad()
-def writer_attention(model, episode, frame: int) -> np.ndarray:
-    """(K, Lv): each bank's weights over the frame's event-feature tokens when the writer makes its candidate
-    (a_{i,k,j} of eq:bank_conditioned_extraction)."""
-    feat = model.event_features(episode.latents[frame][None, None])[0]  # (1, Lv, D)
-    return model.dhem.writer.attention(feat)[1][0].numpy()
+def writer_attention(model, feat: np.ndarray) -> np.ndarray:
+    """Event features (E, Lv, D) -> (E, K, Lv): each bank's weights over the frame's tokens when the writer makes
+    its candidate (a_{i,k,j} of eq:bank_conditioned_extraction)."""
+    return model.dhem.writer.attention(torch.from_numpy(feat))[1].numpy()
 
 
-def by_part(rows: list[list[np.ndarray]], attention: np.ndarray, values: np.ndarray, Lv: int, K: int) -> dict:
+def by_part(rows: list[list[np.ndarray]], attention: np.ndarray, values: np.ndarray) -> dict:
     """Steps 1 and 2 taken apart: the probe on each event-feature token and on each bank's candidate alone, and
     the token each bank's writer query weighs most (mean weights over the demonstrations, attention (E, K, Lv))."""
-    feat = np.stack([r[0] for r in rows]).reshape(len(rows), Lv, -1)
-    cand = np.stack([r[1] for r in rows]).reshape(len(rows), K, -1)
+    E, K, Lv = attention.shape
+    feat = np.stack([r[0] for r in rows]).reshape(E, Lv, -1)
+    cand = np.stack([r[1] for r in rows]).reshape(E, K, -1)
     mean = attention.mean(0)  # (K, Lv)
     return {"token": [probe(feat[:, j], values) for j in range(Lv)],
             "bank": [probe(cand[:, k], values) for k in range(K)],
@@ -99,8 +99,9 @@ def main():
             x = np.stack([r[i] for r in rows])
             print(f"  {name} ({x.shape[1]} dims): {100 * probe(x, values):.0f}%", flush=True)
         if args.by_part:
-            att = np.stack([writer_attention(model, e, args.frame) for e in eps])  # (E, K, Lv)
-            part = by_part(rows, att, values, Lv=att.shape[2], K=att.shape[1])
+            feat = np.stack([r[0] for r in rows]).reshape(len(rows), -1, model.cfg.memory.dim)  # step 1, (E, Lv, D)
+            att = writer_attention(model, feat)
+            part = by_part(rows, att, values)
             print("  per event-feature token: " + " ".join(f"{100 * a:.0f}%" for a in part["token"]))
             print("  per bank's candidate:    " + " ".join(f"{100 * a:.0f}%" for a in part["bank"]))
             print("  each bank's most-weighed token (mean weight): " + " ".join(

@@ -277,7 +277,7 @@ def test_memory_probe_reads_each_step_and_finds_a_planted_variable(one_thread):
     assert memory_probe.probe(planted, values) == 1.0
     assert memory_probe.probe(noise, values) < 0.6
     # the writer's weights: one distribution over the frame's tokens per bank
-    att = memory_probe.writer_attention(model, ep, frame=1)
+    att = memory_probe.writer_attention(model, feat.reshape(1, Lv, D))[0]
     assert att.shape == (K, Lv) and np.allclose(att.sum(1), 1, atol=1e-5) and (att >= 0).all()
     # by part: a variable planted in one token is read there and not in the others; the top token is the heaviest
     E, d = 60, 40
@@ -287,6 +287,6 @@ def test_memory_probe_reads_each_step_and_finds_a_planted_variable(one_thread):
         tok[2] += 3 * np.eye(3)[values[e]] @ proj
         rows.append([tok.ravel(), rng.normal(size=K * d)])
     weights = np.tile(np.eye(Lv)[np.arange(K) % Lv] * 0.9 + 0.1 / Lv, (E, 1, 1))  # bank k weighs token k % Lv
-    part = memory_probe.by_part(rows, weights, values, Lv=Lv, K=K)
+    part = memory_probe.by_part(rows, weights, values)
     assert part["token"][2] == 1.0 and max(part["token"][:2] + part["token"][3:]) < 0.6
     assert max(part["bank"]) < 0.6 and part["top_token"] == [k % Lv for k in range(K)]
