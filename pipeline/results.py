@@ -37,12 +37,24 @@ def series(row: dict) -> str:
     return row["model"] if row.get("handover") is None else f"{row['model']} @ {row['handover']}"
 
 
+def _by_task_then_model(keys) -> list:
+    """(model, task, handover) keys ordered by task, then model, then handover point, each in the order first met
+    (so that a model read from a later source does not trail the table after the other tasks)."""
+    first = lambda xs: {x: i for i, x in reversed(list(enumerate(xs)))}
+    keys = list(keys)
+    task_i, model_i = first([k[1] for k in keys]), first([k[0] for k in keys])
+    hand_i = first([json.dumps(k[2]) for k in keys])
+    return sorted(keys, key=lambda k: (task_i[k[1]], model_i[k[0]], hand_i[json.dumps(k[2])]))
+
+
 def summarize(outcomes: list[dict]) -> list[dict]:
     """Rows per (model, task, handover point) from raw per-rollout outcomes (keys: model, task, success,
-    stages_done, n_stages, choice, value, n_choices; handover, handover_step for handover runs)."""
+    stages_done, n_stages, choice, value, n_choices; handover, handover_step for handover runs), ordered by task,
+    then model, each in the order first met."""
     groups = defaultdict(list)
     for o in outcomes:
         groups[(o["model"], o["task"], o.get("handover"))].append(o)
+    groups = {k: groups[k] for k in _by_task_then_model(groups)}
     rows = []
     for (model, task, handover), eps in groups.items():
         n, k = len(eps), sum(bool(e["success"]) for e in eps)
@@ -174,7 +186,8 @@ def pool_runs(outcomes: list[dict]) -> list[dict]:
         if run is not None:
             runs[(model, o["task"], o.get("handover"))].setdefault(run, []).append(o)
     rows = []
-    for (model, task, handover), by_run in runs.items():
+    for key in _by_task_then_model(runs):
+        (model, task, handover), by_run = key, runs[key]
         [row] = summarize([{**o, "model": model} for eps in by_run.values() for o in eps])
         per_run = {run: summarize(eps)[0] for run, eps in by_run.items()}
         row.update(runs=list(per_run), run_sr=[r["sr"] for r in per_run.values()])

@@ -265,6 +265,16 @@ def test_merge_runs_by_source_sets_trainings_of_one_model_side_by_side(tmp_path)
         merge_runs([seed0.parent], tmp_path / "o", tasks=["press_button"])
 
 
+def test_rows_are_ordered_by_task_then_model_as_first_met(outcomes):
+    """A model read from a later source (here C, after B's put_back_block) sits with its task, not at the end."""
+    late = outcomes + [_o("C", "rearrange_blocks", "M(1)", True, 2, n_stages=2), _o("C", "put_back_block", "M(1)", False, 0)]
+    assert [(r["task"], r["model"]) for r in summarize(late)] == [
+        ("put_back_block", "A"), ("put_back_block", "B"), ("put_back_block", "C"), ("rearrange_blocks", "A"),
+        ("rearrange_blocks", "C"), ("press_button", "A")]
+    pooled = pool_runs([{**o, "model": o["model"] + "@r"} for o in late])
+    assert [(r["task"], r["model"]) for r in pooled] == [(r["task"], r["model"]) for r in summarize(late)]
+
+
 def test_pool_runs_pools_each_models_trainings_and_keeps_each_runs_rate(tmp_path):
     """--pool: a model's runs (MODEL@RUN) in one cell, n = the runs' rollouts together, its Wilson interval over
     them, each run's rate beside it; full-task and handover rollouts pooled apart; names without a run left out."""
