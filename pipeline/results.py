@@ -107,10 +107,13 @@ def success_table(rows: list[dict]) -> str:
         lines.append(f"| {t} | {tmc} | " + " | ".join(cells) + " |")
     for label, sel in (("M(1) average", "M(1)"), ("M(n) average", "M(n)"), ("Overall average", None)):
         cells, any_row = [], False
+        n_tasks = len({r["task"] for r in rows if sel is None or r["tmc"] == sel})
         for m in models:
             rs = [r for r in rows if r["model"] == m and (sel is None or r["tmc"] == sel)]
             any_row |= bool(rs)
-            cells.append("—" if not rs else _pct(sum(r["sr"] for r in rs) / len(rs)))
+            # a column without some of the tasks averages fewer of them: say so, so that it is not read beside the others
+            part = f" ({len(rs)} of {n_tasks} tasks)" if rs and len(rs) < n_tasks else ""
+            cells.append("—" if not rs else _pct(sum(r["sr"] for r in rs) / len(rs)) + part)
         if any_row:
             lines.append(f"| {label} | — | " + " | ".join(cells) + " |")
     return "\n".join(lines)

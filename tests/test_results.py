@@ -95,9 +95,10 @@ def test_success_table_averages_tasks_not_rollouts(outcomes):
     assert _line(table, "Task")[2:] == ["A", "B"]
     assert _line(table, "put_back_block")[2].startswith("25.0 [") and "(n=4)" in _line(table, "put_back_block")[2]
     assert _line(table, "rearrange_blocks")[3] == "—"  # B was not evaluated there
-    assert _line(table, "M(1) average")[2:] == ["62.5", "75.0"]
+    # B has one of the two M(1) tasks and one of three overall: its averages say how many they are over
+    assert _line(table, "M(1) average")[2:] == ["62.5", "75.0 (1 of 2 tasks)"]
     assert _line(table, "M(n) average")[2:] == ["50.0", "—"]
-    assert _line(table, "Overall average")[2:] == [f"{100 * (0.25 + 1 + 0.5) / 3:.1f}", "75.0"]
+    assert _line(table, "Overall average")[2:] == [f"{100 * (0.25 + 1 + 0.5) / 3:.1f}", "75.0 (1 of 3 tasks)"]
 
 
 def test_success_table_without_mn_tasks_has_no_mn_line(outcomes):
@@ -122,7 +123,7 @@ def test_write_results_writes_consistent_md_csv_json(outcomes, tmp_path):
     assert [(r["model"], r["task"], int(r["n"]), float(r["sr"])) for r in table] == \
         [(r["model"], r["task"], r["n"], r["sr"]) for r in rows]
     md = (out / "results.md").read_text()
-    assert "at most 4 rollouts per cell" in md and "| M(1) average | — | 62.5 | 75.0 |" in md
+    assert "at most 4 rollouts per cell" in md and "| M(1) average | — | 62.5 | 75.0 (1 of 2 tasks) |" in md
 
 
 def test_stages_table_counts_where_rollouts_stop(outcomes):
