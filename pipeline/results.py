@@ -40,11 +40,9 @@ def series(row: dict) -> str:
 def _by_task_then_model(keys) -> list:
     """(model, task, handover) keys ordered by task, then model, then handover point, each in the order first met
     (so that a model read from a later source does not trail the table after the other tasks)."""
-    first = lambda xs: {x: i for i, x in reversed(list(enumerate(xs)))}
     keys = list(keys)
-    task_i, model_i = first([k[1] for k in keys]), first([k[0] for k in keys])
-    hand_i = first([json.dumps(k[2]) for k in keys])
-    return sorted(keys, key=lambda k: (task_i[k[1]], model_i[k[0]], hand_i[json.dumps(k[2])]))
+    rank = [{x: i for i, x in enumerate(dict.fromkeys(k[p] for k in keys))} for p in range(3)]  # model, task, point
+    return sorted(keys, key=lambda k: (rank[1][k[1]], rank[0][k[0]], rank[2][k[2]]))
 
 
 def summarize(outcomes: list[dict]) -> list[dict]:
