@@ -23,21 +23,24 @@
 #   TRAIN_NICE [10] the trainings' niceness: a task's rollouts, which start beside the next task's trainings, take
 #                   the cores first, so each task's table comes in without waiting for those trainings (the
 #                   pool's total time is the same; the rollouts' compute times, logged per rollout, are cleaner)
-#   WORKERS [2]     rollout processes                LOGS [data/logs] (appended to)   PRESET [default]
+#   WORKERS [2]     rollout (and collection) processes   LOGS [data/logs] (appended to)   PRESET [default]
 #   DATA [data]     datasets: DATA/pbb for put_back_block (the quickstart's), DATA/TASK for the others
 #   REPLAY_ARGS []  more `dimwam replay` options, e.g. "--max-steps 40" for a smoke run
 #   HANDOVER [decision]   the handover point of the second replay (`dimwam replay --handover`); empty: none
 #   HANDOVER_OUT [OUT-handover]   its evaluation dir (handover and full runs are never mixed in one table)
-# The datasets are collected and encoded beforehand (the others with --encoder data/pbb/encoder, so that all
-# tasks share one latent space; commands in docs/results.md), balanced over the memory values (`--balance`): at
-# the default recipe 50 demonstrations of put_back_block and 120 of every other task (docs/results.md, "The motor
-# table"; 120 measured for swap_blocks, taken for the others).
+#   PREP [1]        first collect and encode the datasets, each resumed where it was cut off and a no-op where it
+#                   is done: DATA/pbb (DEMOS_PBB [50] put_back_block demonstrations), on which the shared encoder is
+#                   fitted (DATA/pbb/encoder), and DATA/TASK (DEMOS [120] demonstrations) for every other task, encoded
+#                   with it so that all tasks share one latent space; balanced over the memory values (`--balance`):
+#                   the default recipe's counts (docs/results.md, "The motor table"; 120 measured for swap_blocks,
+#                   taken for the others). PREP=0: the datasets are made beforehand (DATA/TASK encoded), none touched.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-50}; CKPT=${CKPT:-data/ckpt}; OUT=${OUT:-data/eval/suite}; WORKERS=${WORKERS:-2}
 LOGS=${LOGS:-data/logs}; DATA=${DATA:-data}; SET=${SET:-}; REPLAY_ARGS=${REPLAY_ARGS:-}; PRESET=${PRESET:-default}
 MODELS=${MODELS:-lingbot-va dimwam}; JOBS=${JOBS:-2}; TRAIN_NICE=${TRAIN_NICE:-10}
 HANDOVER=${HANDOVER-decision}; HANDOVER_OUT=${HANDOVER_OUT:-$OUT-handover}
+PREP=${PREP:-1}; DEMOS=${DEMOS:-120}; DEMOS_PBB=${DEMOS_PBB:-50}
 tasks=("$@"); [ ${#tasks[@]} -gt 0 ] || tasks=(put_back_block swap_blocks rearrange_blocks observe_and_pick_up press_button)
 sets=(); for s in $SET; do sets+=(--set "$s"); done
 model_args() {  # the `dimwam train` options that make each model: the preset's own memory, or one of its variants
@@ -49,6 +52,22 @@ model_args() {  # the `dimwam train` options that make each model: the preset's 
 }
 for m in $MODELS; do model_args "$m" > /dev/null; done
 mkdir -p "$LOGS"
+dataset() {  # task: the task's dataset dir
+  if [ "$1" = put_back_block ]; then echo "$DATA/pbb"; else echo "$DATA/$1"; fi
+}
+prep() {  # task episodes encode-options...: collect (resumed) and encode one task's dataset, logged per task
+  local task=$1 n=$2 dir; dir=$(dataset "$1"); shift 2
+  echo "== $task: dataset $dir, $n demonstrations $(date -u +%FT%TZ)"
+  { dimwam collect --task "$task" --episodes "$n" --balance --workers "$WORKERS" --out "$dir" --resume &&
+    dimwam encode "$dir" --preset "${PRESET%%/*}" "$@"; } >> "$LOGS/suite_data_$task.log" 2>&1 ||
+    { echo "docs/suite.sh: the dataset of $task failed, see $LOGS/suite_data_$task.log" >&2; exit 1; }
+}
+if [ "$PREP" = 1 ]; then
+  prep put_back_block "$DEMOS_PBB"  # fits the shared encoder, DATA/pbb/encoder
+  for task in "${tasks[@]}"; do
+    [ "$task" = put_back_block ] || prep "$task" "$DEMOS" --encoder "$DATA/pbb/encoder"
+  done
+fi
 # One pool of JOBS trainings spans the tasks: the next training starts as soon as a core frees up, also when it is
 # the next task's (the trainings of a task take unequal times: waiting for both idled a core). A task's rollouts
 # start as soon as its own trainings are done, beside whatever still trains; replays run one at a time (flock),
@@ -84,7 +103,7 @@ reap() {  # wait for one training; the last of a task starts the task's replay
   fi
 }
 for task in "${tasks[@]}"; do
-  data=$DATA/$task; [ "$task" = put_back_block ] && data=$DATA/pbb
+  data=$(dataset "$task")
   left[$task]=$(wc -w <<< "$MODELS"); ckpts[$task]=""
   for m in $MODELS; do
     while [ "${#running[@]}" -ge "$JOBS" ]; do reap; done

@@ -556,7 +556,7 @@ def _suite(run, tmp_path, **env):
     env = {"PATH": f"{shim.parent}{os.pathsep}{os.environ['PATH']}", "DATA": str(data),
            "CKPT": str(tmp_path / "ckpt"), "OUT": str(tmp_path / "eval"), "LOGS": str(tmp_path / "logs"),
            "PRESET": "debug", "SET": "train.steps=1", "EPISODES": "1", "WORKERS": "0", "REPLAY_ARGS": "--max-steps 8",
-           **env}
+           "PREP": "0", **env}  # DATA/pbb is the fixture's dataset: not to be collected into
     return subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), TASK], capture_output=True, text=True,
                           timeout=600, env={**os.environ, **env})
 
@@ -621,7 +621,8 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     def suite(*tasks, **env):
         events = tmp_path / f"events{len(list(tmp_path.glob('events*')))}"
         env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "LOGS": str(tmp_path / "logs"),
-               "EVENTS": str(events), "DATA": str(tmp_path / "data"), "CKPT": str(tmp_path / "ckpt"), **env}
+               "EVENTS": str(events), "DATA": str(tmp_path / "data"), "CKPT": str(tmp_path / "ckpt"), "PREP": "0",
+               **env}
         proc = subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), *tasks], capture_output=True, text=True,
                               timeout=120, env=env)
         times = {}
@@ -649,6 +650,44 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     proc, t = suite(a, b, FAIL=f"{a}/dimwam")
     assert proc.returncode == 1 and f"a training of {a} failed (exit 5)" in proc.stderr
     assert ("handover:" + b, "end") in t and ("replay:" + a, "start") not in t and ("handover:" + a, "start") not in t
+
+
+def test_suite_script_makes_the_datasets_first(tmp_path):
+    """PREP (the default): before any training, put_back_block's dataset (DATA/pbb, which fits the shared encoder),
+    then each other task's, encoded with that encoder; collections resumed (a rerun continues or does nothing). A
+    failed dataset stops the run before its trainings. PREP=0 touches no dataset. A stand-in `dimwam` logs its
+    commands."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "dimwam").write_text('#!/bin/bash\necho "$*" >> "$EVENTS"\n'
+                                 '[ "$1 $3" = "collect $FAIL" ] && exit 3\nexit 0\n')
+    (bin_ / "dimwam").chmod(0o755)
+    data = tmp_path / "data"
+
+    def suite(**env):
+        events = tmp_path / f"events{len(list(tmp_path.glob('events*')))}"
+        env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "LOGS": str(tmp_path / "logs"),
+               "EVENTS": str(events), "DATA": str(data), "CKPT": str(tmp_path / "ckpt"), "MODELS": "lingbot-va",
+               "HANDOVER": "", "WORKERS": "1", **env}
+        proc = subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), "swap_blocks", "put_back_block"],
+                              capture_output=True, text=True, timeout=120, env=env)
+        return proc, events.read_text().splitlines()
+
+    proc, lines = suite(DEMOS="7")
+    assert proc.returncode == 0, proc.stderr
+    pbb, sb = data / "pbb", data / "swap_blocks"
+    assert lines[:4] == [
+        f"collect --task put_back_block --episodes 50 --balance --workers 1 --out {pbb} --resume",
+        f"encode {pbb} --preset default",
+        f"collect --task swap_blocks --episodes 7 --balance --workers 1 --out {sb} --resume",
+        f"encode {sb} --preset default --encoder {pbb}/encoder"]
+    assert [x.split()[:2] for x in lines[4:6]] == [["train", str(sb)], ["train", str(pbb)]]  # then the trainings
+    assert not any(x.startswith(("collect", "encode")) for x in lines[4:])  # put_back_block's dataset made once
+    proc, lines = suite(PREP="0")
+    assert proc.returncode == 0 and not any(x.startswith(("collect", "encode")) for x in lines), lines
+    proc, lines = suite(FAIL="swap_blocks")
+    assert proc.returncode == 1 and "the dataset of swap_blocks failed" in proc.stderr
+    assert not any(x.startswith("train") for x in lines) and not lines[-1].startswith("encode")
 
 
 @pytest.mark.slow  # the default tier's time budget (~10 min on 2 cores)
