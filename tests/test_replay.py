@@ -593,6 +593,25 @@ def test_suite_script_trains_every_model_and_tabulates_them(run, tmp_path):
     assert [x[:3] for x in log.splitlines() if "== " in x] == ["== "] * 2  # each header on a line of its own
 
 
+def _stand_in_suite(tmp_path, script, **base):
+    """docs/suite.sh beside a stand-in `dimwam` (the bash `script`, which may log to $EVENTS): a function
+    run(*tasks, **env) -> (the finished process, the lines its stand-in logged), each run with a fresh events file
+    (tmp_path/events0, events1, ...); `base` and then `env` are the run's variables."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "dimwam").write_text("#!/bin/bash\n" + script)
+    (bin_ / "dimwam").chmod(0o755)
+
+    def run(*tasks, **env):
+        events = tmp_path / f"events{len(list(tmp_path.glob('events*')))}"
+        env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "LOGS": str(tmp_path / "logs"),
+               "EVENTS": str(events), "DATA": str(tmp_path / "data"), "CKPT": str(tmp_path / "ckpt"), **base, **env}
+        proc = subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), *tasks], capture_output=True, text=True,
+                              timeout=120, env=env)
+        return proc, events.read_text().splitlines() if events.exists() else []
+    return run
+
+
 def test_suite_script_refuses_an_unknown_model(run, tmp_path):
     proc = _suite(run, tmp_path, MODELS="dimwam 2x2")
     assert proc.returncode == 2 and "unknown model '2x2'" in proc.stderr
@@ -605,10 +624,8 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
     its handover replay (none with HANDOVER empty), one replay at a time, ahead of the trainings (TRAIN_NICE). A
     failed training skips only its task's replay and fails the run. A stand-in `dimwam` (train sleeps by model,
     replay sleeps) logs when each command starts and ends."""
-    bin_ = tmp_path / "bin"
-    bin_.mkdir()
-    (bin_ / "dimwam").write_text(
-        '#!/bin/bash\nnow() { python3 -c "import time; print(time.monotonic())"; }\n'
+    script = (
+        'now() { python3 -c "import time; print(time.monotonic())"; }\n'
         'name=$1:$(basename "$(dirname "$4")")/$(basename "$4")\n'
         'if [ "$1" = replay ]; then kind=replay; case " $* " in *" --handover "*) kind=handover ;; esac\n'
         '  while [ "$1" != --task ]; do shift; done; name=$kind:$2; fi\n'
@@ -616,20 +633,11 @@ def test_suite_script_keeps_both_cores_busy_across_tasks(tmp_path):
         'case $name in *lingbot-va) sleep 0.5 ;; train:*) sleep 2 ;; replay:*|handover:*) sleep 1 ;; esac\n'
         'echo "$name end $(now)" >> "$EVENTS"\n'
         '[ -n "$FAIL" ] && [ "$name" = "train:$FAIL" ] && exit 5\nexit 0\n')
-    (bin_ / "dimwam").chmod(0o755)
+    run = _stand_in_suite(tmp_path, script, PREP="0")
 
     def suite(*tasks, **env):
-        events = tmp_path / f"events{len(list(tmp_path.glob('events*')))}"
-        env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "LOGS": str(tmp_path / "logs"),
-               "EVENTS": str(events), "DATA": str(tmp_path / "data"), "CKPT": str(tmp_path / "ckpt"), "PREP": "0",
-               **env}
-        proc = subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), *tasks], capture_output=True, text=True,
-                              timeout=120, env=env)
-        times = {}
-        for line in events.read_text().splitlines():
-            name, what, t = line.split()
-            times[name, what] = float(t)
-        return proc, times
+        proc, lines = run(*tasks, **env)
+        return proc, {(name, what): float(t) for name, what, t in map(str.split, lines)}
 
     proc, t = suite("put_back_block", "swap_blocks")
     assert proc.returncode == 0, proc.stderr
@@ -657,21 +665,12 @@ def test_suite_script_makes_the_datasets_first(tmp_path):
     then each other task's, encoded with that encoder; collections resumed (a rerun continues or does nothing). A
     failed dataset stops the run before its trainings. PREP=0 touches no dataset. A stand-in `dimwam` logs its
     commands."""
-    bin_ = tmp_path / "bin"
-    bin_.mkdir()
-    (bin_ / "dimwam").write_text('#!/bin/bash\necho "$*" >> "$EVENTS"\n'
-                                 '[ "$1 $3" = "collect $FAIL" ] && exit 3\nexit 0\n')
-    (bin_ / "dimwam").chmod(0o755)
+    run = _stand_in_suite(tmp_path, 'echo "$*" >> "$EVENTS"\n[ "$1 $3" = "collect $FAIL" ] && exit 3\nexit 0\n',
+                          MODELS="lingbot-va", HANDOVER="", WORKERS="1")
     data = tmp_path / "data"
 
     def suite(**env):
-        events = tmp_path / f"events{len(list(tmp_path.glob('events*')))}"
-        env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "LOGS": str(tmp_path / "logs"),
-               "EVENTS": str(events), "DATA": str(data), "CKPT": str(tmp_path / "ckpt"), "MODELS": "lingbot-va",
-               "HANDOVER": "", "WORKERS": "1", **env}
-        proc = subprocess.run(["bash", str(ROOT / "docs" / "suite.sh"), "swap_blocks", "put_back_block"],
-                              capture_output=True, text=True, timeout=120, env=env)
-        return proc, events.read_text().splitlines()
+        return run("swap_blocks", "put_back_block", **env)
 
     proc, lines = suite(DEMOS="7")
     assert proc.returncode == 0, proc.stderr
